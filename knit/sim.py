@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from knit.avatar import Avatar
+from knit.avatar import Avatar, clamp_pose
 from knit.config import Scene
 from knit.cuboid import build_cuboid
 from knit.garment import Garment, build_garment
@@ -120,6 +120,7 @@ class KnitSim:
         self.integrator = Integrator()
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
+        self.pose_offset = np.zeros((self.avatar.bone_count, 3))  # rad, added to the clip pose
         self.reset()
 
     # ---- counts
@@ -136,18 +137,31 @@ class KnitSim:
         return self.model.spring_count
 
     # ---- time line
-    def pose_at(self, frame: int):
+    def pose_at(self, frame: int, clip_t: float | None = None):
         """(pose (15,3) rad, root (3,) m) of a frame: rest blended into the clip
-        over the settle frames, then the clip from its start."""
+        over the settle frames, then the clip from its start (or at `clip_t` s
+        into the clip, when the clip's own clock is given), plus `pose_offset`
+        (the live demo's mouse posing), clamped to the joint limits."""
         settle = self.scene.simulation.settle_frames
         if frame < settle:
             w = smoothstep(frame / max(settle, 1))
-            return w * self.clip.pose(0.0), w * self.clip.root(0.0)
-        t = (frame - settle) * self.frame_dt
-        return self.clip.pose(t), self.clip.root(t)
+            pose, root = w * self.clip.pose(0.0), w * self.clip.root(0.0)
+        else:
+            t = (frame - settle) * self.frame_dt if clip_t is None else clip_t
+            pose, root = self.clip.pose(t), self.clip.root(t)
+        if np.any(self.pose_offset):
+            pose = clamp_pose(pose + self.pose_offset)
+        return pose, root
+
+    def set_clip(self, clip: Clip | str):
+        """Play another motion clip from its start (the garment carries on)."""
+        self.clip = clip if isinstance(clip, Clip) else load_clip(clip)
+        self.clip_t = 0.0
 
     def reset(self):
         self.frame = 0
+        self.clip_t = 0.0            # s into the clip after the settle frames
+        self.clip_playing = True     # False: the clip holds its pose, physics runs on
         self.model.set_state(x=self.rest_x, v=np.zeros_like(self.rest_x))
         self.model.a_source = None
         self.proxy.reset()
@@ -165,7 +179,9 @@ class KnitSim:
         """Advance one frame: pose, then the physics substeps."""
         t0 = time.perf_counter()
         self.frame += 1
-        self.pose, self.root = self.pose_at(self.frame)
+        if self.frame > self.scene.simulation.settle_frames and self.clip_playing:
+            self.clip_t += self.frame_dt
+        self.pose, self.root = self.pose_at(self.frame, self.clip_t)
         self.proxy.begin_frame(*self.proxy_state())
         t1 = time.perf_counter()
         self.substep_all()
