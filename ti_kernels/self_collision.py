@@ -31,6 +31,12 @@ max_pairs)` = max_pairs k to the particle's stiffness sum in the Gershgorin
 bound of knit.particles.stable_dt (and max_pairs damping to its damping sum).
 The caller must add both there, or the substep the springs allow may blow up
 at the first deep contact.
+
+Cost (45k particles, 22.5k active, a garment tube with a rolled cuff, radius
+6 mm, one CPU thread): build_pairs 4.2 ms, 80 % of it the neighbour scan; a
+repulsion pass 0.12 ms. A dense cloud with ~16 neighbours each: 21 ms / 1.5 ms.
+Rows of 3 cells in consecutive buckets cut the scan by a quarter (cloud by half)
+against 27 separate bucket look-ups.
 """
 import numpy as np
 import taichi as ti
