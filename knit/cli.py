@@ -124,8 +124,12 @@ def make_parser() -> argparse.ArgumentParser:
     knit(d)
     look(d)
     video(d, "out/demo.mp4")
+    d.add_argument("--max-frames", dest="frames", type=_positive_int,
+                   help="window: quit after N frames (the same as --frames)")
     d.add_argument("--headless", action="store_true", help="export a video even with a display")
     d.add_argument("--screenshot", help="window: save the last frame to this PNG")
+    d.add_argument("--log-json", help="window: write a per-frame record (timings, pose, "
+                                      "layers) to this JSON file on exit")
     e = sub.add_parser("export", help="render a headless video or image sequence")
     common(e)
     knit(e)
@@ -253,21 +257,26 @@ def cmd_demo(args) -> int:
     if args.headless or not _has_display():
         if not args.headless:
             print("knitsim: no display found; rendering the demo headless")
+        if args.screenshot or args.log_json:
+            print("knitsim: --screenshot and --log-json apply to the window only; ignored")
         return cmd_export(args, "out/demo.mp4")
     scene, clip = _load(args)
     size = args.size or (scene.render.width, scene.render.height)
-    if args.screenshot:
-        from knit.export import check_output
-        shot = Path(args.screenshot)
-        if shot.suffix.lower() != ".png":
-            raise UsageError(f"--screenshot: {shot}: must be a .png file")
-        check_output(shot, create_parent=(shot.parent == Path("out")))
+    from knit.export import check_output
+    for flag, value, suffix in (("--screenshot", args.screenshot, ".png"),
+                                ("--log-json", args.log_json, ".json")):
+        if value:
+            path = Path(value)
+            if path.suffix.lower() != suffix:
+                raise UsageError(f"{flag}: {path}: must be a {suffix} file")
+            check_output(path, create_parent=(path.parent == Path("out")))
     init_taichi(args.arch)
     from knit.session import Session
     session = Session(scene, clip, size=size, show_window=True, substeps=args.substeps,
                       view=args.view, chart=args.chart, yarn_budget=args.yarn_budget)
     try:
-        session.run_window(max_frames=args.frames, screenshot=args.screenshot)
+        session.run_window(max_frames=args.frames, screenshot=args.screenshot,
+                           log_json=args.log_json)
     finally:
         session.close()
     return 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import taichi as ti
 
 from knit.config import Scene
 from knit.render import Renderer
@@ -28,23 +27,52 @@ class Session:
     def __init__(self, scene: Scene, clip, *, size, show_window: bool, substeps=None,
                  view: str = "both", chart=None, yarn_budget: int = DEFAULT_YARN_BUDGET):
         self.sim = KnitSim(scene, clip, substeps=substeps)
+        self.scene, self.yarn_budget = scene, yarn_budget
         body_V, body_F = self.sim.avatar.rest_mesh()
         g = self.sim.garment
         self.yarn = None
+        self.chart_name = chart.name if chart is not None else scene.pattern
         if view != "surface":
-            from knit.chart import pattern_chart
-            from knit.yarn import YarnGeometry
-            chart = chart if chart is not None else pattern_chart(scene.pattern)
-            self.yarn = YarnGeometry(g, chart, scene.gauge, budget_triangles=yarn_budget,
-                                     base_color=scene.render.garment_color,
-                                     vertex_offset=len(body_V) + g.vertex_count,
-                                     index_offset=3 * (len(body_F) + len(g.faces)))
+            self.yarn = self._yarn(chart)
         self.renderer = Renderer(scene.render, body_F, len(body_V), g.faces, g.vertex_count,
                                  garment_colors(self.sim, scene.render.garment_color),
                                  size=size, show_window=show_window,
                                  title=f"knitsim - {scene.name}", view=view, yarn=self.yarn)
         self._render_ms = 0.0
         self._rendered = 0
+
+    def _yarn(self, chart=None):
+        """YarnGeometry for a chart (default: the scene's), with the body and
+        surface slots reserved at the front of its buffers."""
+        from knit.chart import pattern_chart
+        from knit.yarn import YarnGeometry
+        body_V, body_F = self.sim.avatar.rest_mesh()
+        g = self.sim.garment
+        chart = chart if chart is not None else pattern_chart(self.scene.pattern)
+        return YarnGeometry(g, chart, self.scene.gauge, budget_triangles=self.yarn_budget,
+                            base_color=self.scene.render.garment_color,
+                            vertex_offset=len(body_V) + g.vertex_count,
+                            index_offset=3 * (len(body_F) + len(g.faces)))
+
+    def attach_yarn(self, pattern: str | None = None):
+        """Knit the garment from another chart (a name in assets/patterns/; default
+        the scene's), or build the yarn a surface-only session lacks: the
+        renderer moves to the new geometry's buffers, its body and surface
+        slots refilled. Taichi never frees fields, so each switch keeps the old
+        buffers allocated: a user action, not a per-frame one."""
+        from knit.chart import pattern_chart
+        chart = pattern_chart(pattern) if pattern else None
+        yarn = self._yarn(chart)
+        r = self.renderer
+        n = r.n_body + r.n_garment
+        col = r.colors.to_numpy()[:n]
+        r.yarn, self.yarn = yarn, yarn
+        r.verts, r.normals, r.colors, r.indices = yarn.vertices, yarn.normals, yarn.colors, yarn.indices
+        full = r.colors.to_numpy()
+        full[:n] = col
+        r.colors.from_numpy(full)
+        r.set_surface_faces(np.ones(len(r.garment_faces), bool))
+        self.chart_name = pattern or self.scene.pattern
 
     def advance(self):
         self.sim.step()
@@ -69,29 +97,15 @@ class Session:
     def render_ms(self) -> float:
         return self._render_ms / max(self._rendered, 1)
 
-    def run_window(self, max_frames=None, screenshot=None):
-        """The live window: the right mouse button orbits, W A S D Q E move
-        (GGUI's camera controls), space pauses, r resets, Esc quits. With
-        `screenshot`, the last frame drawn is saved there as PNG."""
-        win, cam = self.renderer.window, self.renderer.camera
-        paused, frames = False, 0
-        while win.running and (max_frames is None or frames < max_frames):
-            for e in win.get_events(ti.ui.PRESS):
-                if e.key == ti.ui.ESCAPE:
-                    win.running = False
-                elif e.key == " ":
-                    paused = not paused
-                elif e.key == "r":
-                    self.sim.reset()
-            if not paused:
-                self.advance()
-            cam.track_user_inputs(win, movement_speed=0.02, hold_key=ti.ui.RMB)
-            self.draw()
-            frames += 1
-            last = not win.running or (max_frames is not None and frames >= max_frames)
-            if last and screenshot is not None:
-                win.save_image(str(screenshot))        # before show(): the frame just drawn
-            win.show()
+    def run_window(self, max_frames=None, screenshot=None, log_json=None, view=None):
+        """The live window (knit/demo_ui.py: posing, orbit, panel, keys, log).
+        With `screenshot`, the last frame drawn is saved there as PNG; with
+        `log_json`, the per-frame record is written there on exit."""
+        from knit.demo_ui import LiveDemo
+        demo = LiveDemo(self, view=view or self.renderer.view, log_json=log_json,
+                        screenshot=screenshot)
+        demo.run(max_frames)
+        return demo
 
     def close(self):
         self.renderer.close()
