@@ -225,3 +225,29 @@ class KnitSim:
                 "particles": int(self.particle_count), "springs": int(self.spring_count),
                 "dt": float(self.dt), "substeps": int(self.substeps),
                 "bones": int(self.avatar.bone_count)}
+
+    def set_stiffness_scale(self, s: float):
+        """Scale the stretch and shear stiffness to `s` times the scene's (the
+        demo panel's slider): springs rebuilt and refilled in place, the
+        particles keep their state, and dt and the substeps follow the new
+        stability bound (an explicit --substeps is replaced by it)."""
+        import dataclasses
+        if not hasattr(self, "_material0"):
+            self._material0 = dataclasses.replace(self.scene.material)
+        m0, mat = self._material0, self.scene.material
+        mat.stretch_course, mat.stretch_wale, mat.shear = (
+            s * m0.stretch_course, s * m0.stretch_wale, s * m0.shear)
+        x, v = self.model.positions(), self.model.velocities()
+        self.builder = build_cuboid(self.garment, self.scene)
+        self.model.refill(self.builder)
+        self.model.set_state(x=x, v=v)
+        arrays = self.builder.arrays()
+        lay, layers, extra = getattr(self.scene, "layers", None), getattr(self, "layers", None), {}
+        if layers is not None and lay.self_collision and layers.ratios[2] > 0:
+            from knit.hybrid import SC_MAX_PAIRS
+            from ti_kernels.self_collision import extra_stiffness
+            extra = {"extra_k": extra_stiffness(lay.self_collision_stiffness, SC_MAX_PAIRS)}
+        self.dt_bound = stable_dt(arrays.mass, arrays.spring_ij, arrays.spring_k,
+                                  damping=mat.damping, **extra)
+        self.substeps = substeps_for(self.frame_dt, self.dt_bound, self.scene.simulation.safety)
+        self.dt = self.frame_dt / self.substeps
