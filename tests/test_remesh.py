@@ -1,0 +1,297 @@
+"""Adaptive remeshing (knit/remesh.py, Narain et al. 2012; paper eq. 4): invariants
+of split / flip / collapse against closed forms and brute force."""
+import time
+
+import numpy as np
+import pytest
+
+from knit.remesh import (Layer, Origin, RemeshMesh, connectivity, delaunay_violation, edge_metric,
+                         interpolate, locate, mass_lumped, mesh_problems, remesh, split_position,
+                         tension_field)
+
+
+# ---------------------------------------------------------------- fixtures
+
+def grid(nx, ny, h, jitter=0.0, seed=0):
+    """Flat nx x ny grid of squares of side h, each cut by its diagonal; x = (u, 0).
+    `jitter` moves interior vertices by up to jitter*h (same seed, same mesh)."""
+    gx, gy = np.meshgrid(np.arange(nx + 1) * h, np.arange(ny + 1) * h, indexing="xy")
+    u = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    if jitter:
+        rng = np.random.default_rng(seed)
+        inner = (u[:, 0] > 0) & (u[:, 0] < nx * h - 1e-12) & (u[:, 1] > 0) & (u[:, 1] < ny * h - 1e-12)
+        u[inner] += rng.uniform(-jitter, jitter, (inner.sum(), 2)) * h
+    idx = np.arange((nx + 1) * (ny + 1)).reshape(ny + 1, nx + 1)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return RemeshMesh(np.concatenate([u, np.zeros((len(u), 1))], axis=1), u, None, faces)
+
+
+def cylinder(r, n_around, n_along, angle, length):
+    """Patch of a cylinder of radius r (m) spanning `angle` rad and `length` m;
+    material coordinates are arc length around and distance along the axis."""
+    g = grid(n_around, n_along, 1.0)
+    th = g.u[:, 0] / n_around * angle
+    z = g.u[:, 1] / n_along * length
+    x = np.stack([r * np.cos(th), r * np.sin(th), z], axis=1)
+    return RemeshMesh(x, np.stack([r * th, z], axis=1), None, g.faces)
+
+
+def uniform(mesh, M):
+    return np.tile(np.asarray(M, float), (mesh.vertex_count, 1, 1))
+
+
+def edge_F(mesh, R):
+    e = mesh.edges()
+    return edge_metric(R[e[:, 0]], R[e[:, 1]], mesh.u[e[:, 1]] - mesh.u[e[:, 0]])
+
+
+def edge_lengths(mesh):
+    e = mesh.edges()
+    return np.linalg.norm(mesh.u[e[:, 1]] - mesh.u[e[:, 0]], axis=1)
+
+
+def boundary_length(mesh):
+    con = mesh.connectivity()
+    e = con.edges[con.boundary]
+    return np.linalg.norm(mesh.u[e[:, 1]] - mesh.u[e[:, 0]], axis=1).sum()
+
+
+def has_vertex_at(mesh, p):
+    return np.min(np.linalg.norm(mesh.u - p, axis=1)) < 1e-12
+
+
+def assert_valid(old, new):
+    """Remesh invariants on a planar patch: a valid mesh, every triangle counter-
+    clockwise in material space, the same domain (area to 1e-9 relative, boundary
+    length to 1e-9) and its corners kept."""
+    assert mesh_problems(new) == []
+    assert np.all(new.material_areas() > 0)
+    a0 = old.material_areas().sum()
+    assert abs(new.material_areas().sum() - a0) <= 1e-9 * a0
+    assert abs(boundary_length(new) - boundary_length(old)) <= 1e-9 * boundary_length(old)
+    lo, hi = old.u.min(axis=0), old.u.max(axis=0)
+    for p in ([lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]):
+        assert has_vertex_at(new, p)
+
+
+# ---------------------------------------------------------------- eq. 4 and the tension field
+
+def test_edge_metric_is_eq4():
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(50, 2, 2))
+    Ri, Rj = A @ A.transpose(0, 2, 1), np.eye(2) * rng.uniform(1, 2, (50, 1, 1))
+    uij = rng.normal(size=(50, 2))
+    ref = [uij[k] @ ((Ri[k] + Rj[k]) / 2) @ uij[k] for k in range(50)]
+    assert np.allclose(edge_metric(Ri, Rj, uij), ref, rtol=1e-13)
+
+
+def test_tension_field_curvature_velocity_layers_and_clamp():
+    r, theta = 0.1, 0.05                         # a normal may turn 0.05 rad over one edge
+    m = cylinder(r, 40, 20, 2.0, 0.2)
+    z = m.u[:, 1:2]
+    m.v = np.concatenate([np.zeros_like(z), np.zeros_like(z), 3.0 * z], axis=1)   # dv_z/dz = 3 /s
+    max_edge = 0.05
+    R = tension_field(m, curvature_weight=1 / theta, velocity_weight=0.0, min_edge=1e-3, max_edge=max_edge)
+    inner = (m.u[:, 0] > 0.02) & (m.u[:, 0] < 0.18) & (m.u[:, 1] > 0.02) & (m.u[:, 1] < 0.18)
+    # grad_u n = (1/r) e_around: M = diag(1/(r theta)^2, 0), the 0 clamped to 1/max_edge^2
+    ref = np.diag([1 / (r * theta) ** 2, 1 / max_edge ** 2])
+    assert np.allclose(R[inner], ref, rtol=2e-3)
+    # grad_u v = (0, 0, 3/s) along the axis: M_vel = diag(0, (3 * 10)^2), the 0 clamped
+    Rv = tension_field(m, curvature_weight=0.0, velocity_weight=10.0, min_edge=1e-3, max_edge=max_edge)
+    assert np.allclose(Rv, np.diag([1 / max_edge ** 2, 30.0 ** 2]), rtol=1e-9)
+    layer = np.where(m.u[:, 0] < 0.1, Layer.LOOSE, Layer.FLOATING)
+    Rl = tension_field(m, curvature_weight=1 / theta, velocity_weight=0.0, min_edge=1e-3, max_edge=max_edge,
+                       layer=layer)
+    loose, floating = inner & (layer == Layer.LOOSE), inner & (layer == Layer.FLOATING)
+    assert np.allclose(Rl[loose, 0, 0], 2.0 * R[loose, 0, 0], rtol=1e-9)
+    assert np.allclose(Rl[floating, 0, 0], 0.5 * R[floating, 0, 0], rtol=1e-9)
+    Rc = tension_field(m, curvature_weight=1e3, velocity_weight=0.0, min_edge=0.004, max_edge=max_edge)
+    lam = np.linalg.eigvalsh(Rc)
+    assert lam.max() <= 1 / 0.004 ** 2 * (1 + 1e-9) and lam.min() >= 1 / max_edge ** 2 * (1 - 1e-9)
+
+
+# ---------------------------------------------------------------- refine, coarsen, flip
+
+def test_refine_uniform_until_every_F_le_1():
+    m = grid(10, 10, 0.01)
+    h = 0.004
+    new, rep = remesh(m, uniform(m, np.eye(2) / h ** 2))
+    assert rep.splits > 0 and rep.max_F <= 1.0
+    assert np.all(edge_F(new, rep.R) <= 1.0 + 1e-12)
+    assert edge_lengths(new).max() <= h * (1 + 1e-9)              # F <= 1 with R = I/h^2
+    assert new.vertex_count > 4 * m.vertex_count
+    assert_valid(m, new)
+
+
+def test_coarsen_reduces_vertices_and_keeps_F_le_1():
+    m = grid(30, 30, 0.004, jitter=0.2)
+    new, rep = remesh(m, uniform(m, np.eye(2) / 0.02 ** 2), margin=0.2)
+    assert rep.collapses > 0 and new.vertex_count < 0.5 * m.vertex_count
+    assert np.all(edge_F(new, rep.R) <= 1.0)
+    assert_valid(m, new)
+
+
+def test_after_remesh_no_edge_breaks_the_flip_criterion():
+    m = grid(16, 16, 0.01, jitter=0.35, seed=3)
+    M = np.diag([1 / 0.006 ** 2, 1 / 0.012 ** 2])
+    new, rep = remesh(m, uniform(m, M))
+    assert rep.flips > 0
+    con = new.connectivity()
+    e = np.nonzero(~con.boundary)[0]
+    f0, k0, f1, k1 = con.edge_faces[e, 0], con.edge_slot[e, 0], con.edge_faces[e, 1], con.edge_slot[e, 1]
+    F = new.faces
+    i, j, k, l = F[f0, k0], F[f0, (k0 + 1) % 3], F[f0, (k0 + 2) % 3], F[f1, (k1 + 2) % 3]
+    s = delaunay_violation(new.u[i], new.u[j], new.u[k], new.u[l], np.broadcast_to(M, (len(e), 2, 2)))
+    assert s.min() >= -1e-6
+    assert_valid(m, new)
+
+
+def test_delaunay_criterion_is_the_circumcircle_test_for_an_isotropic_metric():
+    # unit square (0,0),(1,0),(1,1),(0,1): cocircular -> 0; pull l inside -> flip
+    ui, uj, uk = np.array([0.0, 0.0]), np.array([1.0, 1.0]), np.array([0.0, 1.0])
+    assert abs(delaunay_violation(ui, uj, uk, np.array([1.0, 0.0]), np.eye(2))) < 1e-12
+    assert delaunay_violation(ui, uj, uk, np.array([0.8, 0.2]), np.eye(2)) < 0
+    assert delaunay_violation(ui, uj, uk, np.array([1.5, -0.5]), np.eye(2)) > 0
+
+
+def test_anisotropic_tensor_elongates_elements_along_the_soft_direction():
+    m = grid(8, 8, 0.02)
+    M = np.diag([1 / 0.02 ** 2, 1 / 0.005 ** 2])                # eigenvalues 16x apart
+    new, rep = remesh(m, uniform(m, M))
+    e = new.edges()
+    d = np.abs(new.u[e[:, 1]] - new.u[e[:, 0]])
+    assert d[:, 0].mean() / d[:, 1].mean() > 2.0
+    assert np.all(edge_F(new, rep.R) <= 1.0 + 1e-12)
+    assert_valid(m, new)
+
+
+def test_rejects_inverted_input():
+    m = grid(2, 2, 0.01)
+    m.faces = m.faces[:, ::-1].copy()
+    with pytest.raises(ValueError):
+        remesh(m, uniform(m, np.eye(2)))
+
+
+# ---------------------------------------------------------------- curvature correction and origins
+
+def test_split_on_a_cylinder_lands_closer_than_the_midpoint():
+    r = 0.1
+    m = cylinder(r, 20, 10, 1.5, 0.1)
+    new, rep = remesh(m, uniform(m, np.eye(2) / 0.004 ** 2), max_passes=1)
+    made = rep.origin_kind == Origin.EDGE
+    assert made.sum() > 100
+    a, b = rep.origin_vertices[made, 0], rep.origin_vertices[made, 1]
+    mid = 0.5 * (m.x[a] + m.x[b])
+    err_mid = np.abs(np.linalg.norm(mid[:, :2], axis=1) - r)
+    # first-generation splits of old edges: the correction alone, exact across the axis
+    n = m.vertex_normals()
+    first = split_position(m.x[a], m.x[b], n[a], n[b])
+    err_first = np.abs(np.linalg.norm(first[:, :2], axis=1) - r)
+    assert err_first.mean() < 0.1 * err_mid.mean()
+    err_new = np.abs(np.linalg.norm(new.x[made, :2], axis=1) - r)
+    assert err_new.mean() < 0.2 * err_mid.mean() and err_new.max() < err_mid.max()
+
+
+def test_origin_weights_reproduce_material_coordinates():
+    m = grid(12, 12, 0.01, jitter=0.3, seed=5)
+    h = np.where(m.u[:, 0] < 0.06, 0.004, 0.03)
+    new, rep = remesh(m, np.eye(2)[None] / h[:, None, None] ** 2)
+    ids, w = rep.origin_vertices, rep.origin_weights
+    u = np.einsum("pk,pkd->pd", w, m.u[np.maximum(ids, 0)] * (ids >= 0)[:, :, None])
+    assert np.allclose(u, new.u, atol=1e-12)
+    assert np.allclose(w.sum(axis=1), 1.0)
+    kind = rep.origin_kind
+    assert set(np.unique(kind)) <= {Origin.VERTEX, Origin.EDGE, Origin.FACE}
+    assert np.all(ids[kind == Origin.VERTEX, 1:] == -1) and np.all(ids[kind == Origin.EDGE, 2] == -1)
+    assert rep.collapses > 0 and rep.splits > 0
+    c = new.u[new.faces].mean(axis=1)
+    bary = locate(m, c)[1]
+    assert len(rep.face_map) == len(new.faces) and np.all(bary >= 0)
+    assert_valid(m, new)
+
+
+# ---------------------------------------------------------------- locate, mass
+
+def brute_locate(mesh, p):
+    """O(P F): the containing face, else the nearest one."""
+    tri = mesh.u[mesh.faces]
+    out = []
+    for q in p:
+        d1, d2, dq = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], q - tri[:, 0]
+        det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+        l1 = (dq[:, 0] * d2[:, 1] - dq[:, 1] * d2[:, 0]) / det
+        l2 = (d1[:, 0] * dq[:, 1] - d1[:, 1] * dq[:, 0]) / det
+        inside = np.nonzero(np.minimum(np.minimum(l1, l2), 1 - l1 - l2) >= -1e-12)[0]
+        if len(inside):
+            out.append((inside[0], 0.0))
+            continue
+        best = np.inf
+        for t in tri:
+            for s in range(3):
+                q0, q1 = t[s], t[(s + 1) % 3]
+                e = q1 - q0
+                tt = np.clip(np.dot(q - q0, e) / np.dot(e, e), 0, 1)
+                best = min(best, np.linalg.norm(q0 + tt * e - q))
+        out.append((-1, best))
+    return out
+
+
+def test_locate_agrees_with_brute_force():
+    m = grid(15, 12, 0.01, jitter=0.3, seed=2)
+    rng = np.random.default_rng(7)
+    p = rng.uniform([-0.02, -0.02], [0.17, 0.14], (400, 2))
+    face, bary = locate(m, p)
+    assert np.all(bary >= 0) and np.allclose(bary.sum(axis=1), 1)
+    back = interpolate(m, m.u, face, bary)
+    for q, (fb, dist), fq, bq in zip(p, brute_locate(m, p), face, back):
+        if fb >= 0:                                                  # inside: the same point back
+            assert np.allclose(bq, q, atol=1e-12)
+        else:                                                        # outside: the nearest point
+            assert abs(np.linalg.norm(bq - q) - dist) < 1e-12
+
+
+def test_locate_after_remesh_keeps_points_on_a_cylinder():
+    r = 0.1
+    m = cylinder(r, 60, 30, 1.2, 0.15)                               # 2 mm x 5 mm cells
+    R = tension_field(m, curvature_weight=1 / 0.08, velocity_weight=0.0, min_edge=0.002, max_edge=0.03)
+    new, rep = remesh(m, R)
+    assert rep.collapses > 0
+    face, bary = locate(new, m.u)
+    x = interpolate(new, new.x, face, bary)
+    assert np.linalg.norm(x - m.x, axis=1).max() < 0.5e-3
+    assert mesh_problems(new) == []
+
+
+def test_mass_lumped_sums_to_density_times_area():
+    m = grid(9, 7, 0.01, jitter=0.3)
+    mass = mass_lumped(m, 0.3)
+    assert abs(mass.sum() - 0.3 * 0.09 * 0.07) < 1e-15
+    inner = grid(9, 7, 0.01)
+    centre = np.argmin(np.linalg.norm(inner.u - [0.05, 0.04], axis=1))
+    assert np.isclose(mass_lumped(inner, 0.3)[centre], 0.3 * 0.01 ** 2)   # six triangles of h^2/2, a third each
+
+
+def test_connectivity_rejects_non_manifold_and_misoriented():
+    with pytest.raises(ValueError):
+        connectivity(np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]]), 5)
+    with pytest.raises(ValueError):
+        connectivity(np.array([[0, 1, 2], [0, 1, 3]]), 4)
+
+
+def test_timing_20k_vertices():
+    m = grid(140, 140, 0.01, jitter=0.2)
+    assert m.vertex_count > 19_000
+    h = np.where(m.u[:, 0] < 0.3, 0.006, 0.025)                      # refine a strip, coarsen the rest
+    R = np.eye(2)[None] / h[:, None, None] ** 2
+    t = time.perf_counter()
+    new, rep = remesh(m, R)
+    t_remesh = time.perf_counter() - t
+    t = time.perf_counter()
+    locate(new, m.u)
+    t_locate = time.perf_counter() - t
+    print(f"\nremesh {m.vertex_count} -> {new.vertex_count} vertices: {t_remesh:.2f} s "
+          f"({rep.splits} splits, {rep.flips} flips, {rep.collapses} collapses, {rep.passes} passes); "
+          f"locate {m.vertex_count} points: {1e3 * t_locate:.0f} ms")
+    assert rep.max_F <= 1.0
