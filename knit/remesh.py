@@ -289,32 +289,32 @@ def edge_metric(R_i: np.ndarray, R_j: np.ndarray, u_ij: np.ndarray) -> np.ndarra
     """Action factor F_ij = u_ij^T ((R_i + R_j)/2) u_ij (paper eq. 4), over (...,2,2)
     tensors and (...,2) material edge vectors; dimensionless."""
     M = 0.5 * (R_i + R_j)
-    return np.einsum("...i,...ij,...j->...", u_ij, M, u_ij)
+    d0, d1 = u_ij[..., 0], u_ij[..., 1]
+    return M[..., 0, 0] * d0 * d0 + (M[..., 0, 1] + M[..., 1, 0]) * d0 * d1 + M[..., 1, 1] * d1 * d1
 
 
 # ---------------------------------------------------------------- the three operations
 
 @dataclass
 class _State:
-    """The mesh being remeshed, plus what rides along: R (V,2,2) and the old
-    vertex each vertex is (-1 for a vertex made by a split)."""
+    """The mesh being remeshed, plus what rides along: R (V,2,2), the old
+    vertex each vertex is (src, -1 for a vertex made by a split), and `dirty`
+    (V,) bool, vertices whose star changed since collapses were last checked
+    (a collapse found invalid stays invalid until a or b turns dirty)."""
     x: np.ndarray
     u: np.ndarray
     v: np.ndarray
     R: np.ndarray
     src: np.ndarray
     faces: np.ndarray
+    dirty: np.ndarray
+
+    def touch(self, faces: np.ndarray) -> None:
+        self.dirty[self.faces[faces].ravel()] = True
 
     def metric(self, edges: np.ndarray) -> np.ndarray:
         i, j = edges[:, 0], edges[:, 1]
         return edge_metric(self.R[i], self.R[j], self.u[j] - self.u[i])
-
-
-def _unique_rank(score: np.ndarray) -> np.ndarray:
-    """Rank 0..n-1 by score, ties broken by index, so a rank names one element."""
-    r = np.empty(len(score), np.int64)
-    r[np.argsort(score, kind="stable")] = np.arange(len(score))
-    return r
 
 
 class _Claims:
@@ -365,13 +365,15 @@ def split_position(x0, x1, n0, n1):
     return 0.5 * (x0 + x1) + s[..., None] * nm
 
 
-def _split_sweep(st: _State) -> int:
-    """Split the edges with F > 1 that are the largest of every face they touch."""
+def _split_sweep(st: _State) -> np.ndarray:
+    """Split an independent set of the edges with F > 1, largest first. Each
+    face holds at most one split edge, so it becomes two faces in place and
+    orientation carries over. Returns the ids of the faces made or changed."""
     con = connectivity(st.faces, len(st.u))
     Fe = st.metric(con.edges)
     cand = np.nonzero(Fe > 1.0)[0]
     if len(cand) == 0:
-        return 0
+        return np.zeros(0, np.int64)
     ef = con.edge_faces[cand]
     side = ef >= 0
     rep = np.repeat(np.arange(len(cand)), side.sum(axis=1))
@@ -385,6 +387,7 @@ def _split_sweep(st: _State) -> int:
     st.v = np.concatenate([st.v, 0.5 * (st.v[i] + st.v[j])])
     st.R = np.concatenate([st.R, 0.5 * (st.R[i] + st.R[j])])
     st.src = np.concatenate([st.src, -np.ones(len(sel), np.int64)])
+    st.dirty = np.concatenate([st.dirty, np.ones(len(sel), bool)])
     mid = -np.ones(len(con.edges), np.int64)
     mid[sel] = new
     fm = mid[con.face_edges]                                      # (F,3)
@@ -396,8 +399,11 @@ def _split_sweep(st: _State) -> int:
     p2 = st.faces[hit, (k + 2) % 3]
     faces = st.faces.copy()
     faces[hit] = np.stack([p0, m, p2], axis=1)
+    nf = len(faces)
     st.faces = np.concatenate([faces, np.stack([m, p1, p2], axis=1)])
-    return len(sel)
+    changed = np.concatenate([hit, nf + np.arange(len(hit))])
+    st.touch(changed)
+    return changed
 
 
 def delaunay_violation(ui, uj, uk, ul, M):
@@ -416,16 +422,22 @@ def delaunay_violation(ui, uj, uk, ul, M):
     return sk * cl + ck * sl
 
 
-def _flip_sweep(st: _State, guard: bool = False) -> int:
+def _flip_sweep(st: _State, guard: bool = False, near: np.ndarray | None = None) -> np.ndarray:
     """Flip an independent set of the edges that break the Delaunay criterion,
     worst first, where the flip keeps both new triangles counter-clockwise.
+    Only edges of the faces `near` (ids) are tested; None tests all.
     `guard`: never trade an edge for one that must be split. After collapses
     this breaks a cycle: with R varying, the four-vertex tensor of the flip test
     and the two-vertex one of F disagree, so split -> collapse -> flip could
-    repeat forever."""
+    repeat forever. Returns the ids of the flipped faces."""
     f = st.faces
     con = connectivity(f, len(st.u))
-    e = np.nonzero(~con.boundary)[0]
+    inner = ~con.boundary
+    if near is not None:
+        mark = np.zeros(len(f), bool)
+        mark[near] = True
+        inner &= mark[con.edge_faces[:, 0]] | mark[np.maximum(con.edge_faces[:, 1], 0)]
+    e = np.nonzero(inner)[0]
     f0, k0 = con.edge_faces[e, 0], con.edge_slot[e, 0]
     f1, k1 = con.edge_faces[e, 1], con.edge_slot[e, 1]
     i, j, k = f[f0, k0], f[f0, (k0 + 1) % 3], f[f0, (k0 + 2) % 3]
@@ -444,7 +456,7 @@ def _flip_sweep(st: _State, guard: bool = False) -> int:
     pos = np.clip(np.searchsorted(keys, kl), 0, len(keys) - 1)
     ok &= keys[pos] != kl
     if not ok.any():
-        return 0
+        return np.zeros(0, np.int64)
     c = np.nonzero(ok)[0]
     rep = np.repeat(np.arange(len(c)), 2)
     claim = np.stack([f0[c], f1[c]], axis=1).ravel()
@@ -453,15 +465,20 @@ def _flip_sweep(st: _State, guard: bool = False) -> int:
     faces[f0[pick]] = np.stack([k[pick], i[pick], l[pick]], axis=1)
     faces[f1[pick]] = np.stack([l[pick], j[pick], k[pick]], axis=1)
     st.faces = faces
-    return len(pick)
+    changed = np.concatenate([f0[pick], f1[pick]])
+    st.touch(changed)
+    return changed
 
 
-def _flip_until_delaunay(st: _State, guard: bool = False, max_sweeps: int = 64) -> int:
+def _flip_until_delaunay(st: _State, guard: bool = False, near: np.ndarray | None = None,
+                         max_sweeps: int = 64) -> int:
+    """Flip sweeps until none flips; each sweep after the first tests only the
+    edges of the faces the previous one flipped."""
     total = 0
     for _ in range(max_sweeps):
-        n = _flip_sweep(st, guard)
-        total += n
-        if n == 0:
+        near = _flip_sweep(st, guard, near)
+        total += len(near) // 2
+        if len(near) == 0:
             break
     return total
 
@@ -491,17 +508,18 @@ def _corners(u: np.ndarray, con: Connectivity) -> np.ndarray:
 
 
 def _collapse_candidates(st: _State, con: Connectivity, margin: float):
-    """Directed collapses a -> b (remove a, keep b) that pass the cheap tests:
-    F_ab <= 1 - margin (a longer edge would only create longer ones), boundary
-    rules (a boundary vertex that is no corner slides along a boundary edge), and
-    the link condition (Dey et al.: a and b share exactly the vertices across
-    ab), which keeps the surface manifold. Returns a, b, edge id."""
+    """Directed collapses a -> b (remove a, keep b) worth checking: a or b is
+    dirty, F_ab <= 1 - margin (a longer edge would only create longer ones),
+    the boundary rules hold (a boundary vertex that is no corner slides along a
+    boundary edge), and so does the link condition (Dey et al.: a and b share
+    exactly the vertices across ab), which keeps the surface manifold.
+    Returns a, b, edge id, shortest first."""
     nv = len(st.u)
     Fe = st.metric(con.edges)
     bnd_e = con.boundary
     bnd_v = np.zeros(nv, bool)
     bnd_v[con.edges[bnd_e].ravel()] = True
-    ce = np.nonzero(Fe <= 1.0 - margin)[0]
+    ce = np.nonzero((Fe <= 1.0 - margin) & (st.dirty[con.edges[:, 0]] | st.dirty[con.edges[:, 1]]))[0]
     eid = np.concatenate([ce, ce])
     a = np.concatenate([con.edges[ce, 0], con.edges[ce, 1]])
     b = np.concatenate([con.edges[ce, 1], con.edges[ce, 0]])
@@ -511,69 +529,66 @@ def _collapse_candidates(st: _State, con: Connectivity, margin: float):
                       shape=(nv, nv))
     common = np.asarray((A @ A)[a, b]).ravel()
     ok = common == np.where(bnd_e[eid], 1, 2)
-    order = np.argsort(Fe[eid[ok]], kind="stable")                # shortest first
+    order = np.argsort(Fe[eid[ok]], kind="stable")
     return a[ok][order], b[ok][order], eid[ok][order]
 
 
-def _collapse_valid(st: _State, a, b, o, vf, start, margin: float) -> np.ndarray:
+def _collapse_valid(st: _State, a, b, o, vf, start, normals, margin: float) -> np.ndarray:
     """(n,) bool: collapse a -> b keeps every surviving face of a (a replaced by
     b) counter-clockwise and non-degenerate in material space, turned by less
     than 90 degrees in world space, and creates no edge b-c with F > 1 - margin.
-    o (n,2): the vertices across edge ab (their edges to b exist already)."""
+    o (n,2): the vertices across edge ab (their edges to b exist already);
+    normals (F,3): the faces' world normals, unnormalised."""
     u, x, f = st.u, st.x, st.faces
     rep, pos = _expand(start, a)
-    fv = f[vf[pos]]
+    face = vf[pos]
+    fv = f[face]
     ar, br = a[rep], b[rep]
-    keep = ~np.any(fv == br[:, None], axis=1)                     # faces of ab vanish
-    rep, fv, ar, br = rep[keep], fv[keep], ar[keep], br[keep]
-    ka = np.argmax(fv == ar[:, None], axis=1)
-    rows = np.arange(len(fv))
-    c1, c2 = fv[rows, (ka + 1) % 3], fv[rows, (ka + 2) % 3]
+    keep = (fv[:, 0] != br) & (fv[:, 1] != br) & (fv[:, 2] != br)      # faces of ab vanish
+    rep, face, fv, ar, br = rep[keep], face[keep], fv[keep], ar[keep], br[keep]
+    ka = np.where(fv[:, 0] == ar, 0, np.where(fv[:, 1] == ar, 1, 2))
+    c1 = np.take_along_axis(fv, ((ka + 1) % 3)[:, None], axis=1)[:, 0]
+    c2 = np.take_along_axis(fv, ((ka + 2) % 3)[:, None], axis=1)[:, 0]
     good = _shape_ok(u[br], u[c1], u[c2])
-    x1, x2 = x[c1], x[c2]
-    good &= np.sum(np.cross(x1 - x[ar], x2 - x[ar]) * np.cross(x1 - x[br], x2 - x[br]), axis=1) > 0.0
+    x1, x2, xb = x[c1], x[c2], x[br]
+    good &= np.einsum("ij,ij->i", normals[face], _cross3(x1 - xb, x2 - xb)) > 0.0
     oo = o[rep]
+    Rb, ub = st.R[br], u[br]
     for c in (c1, c2):
         made = (c != oo[:, 0]) & (c != oo[:, 1])
-        good &= ~made | (edge_metric(st.R[br], st.R[c], u[c] - u[br]) <= 1.0 - margin)
+        good &= ~made | (edge_metric(Rb, st.R[c], u[c] - ub) <= 1.0 - margin)
     return np.bincount(rep[~good], minlength=len(a)) == 0
 
 
-def _collapse_sweep(st: _State, margin: float, rounds: int = 8) -> int:
+def _cross3(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    return np.stack([p[:, 1] * q[:, 2] - p[:, 2] * q[:, 1], p[:, 2] * q[:, 0] - p[:, 0] * q[:, 2],
+                     p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]], axis=1)
+
+
+def _collapse_sweep(st: _State, margin: float) -> np.ndarray:
     """Collapse an independent set of valid edge collapses, shortest (in F) first.
     Collapse (a -> b) removes vertex a and reconnects its faces to b; it claims
-    the faces of a and of b, so collapses of one sweep never interact. Validity
-    is checked only for the greedy picks (most candidates lose the independent
-    set anyway); a failed pick frees its faces for the next round's picks."""
+    the faces of a and of b, so collapses of one sweep never interact. Returns
+    the ids (after the sweep) of the faces around every kept b."""
     nv = len(st.u)
     con = connectivity(st.faces, nv)
     a, b, eid = _collapse_candidates(st, con, margin)
+    st.dirty[:] = False
     if len(a) == 0:
-        return 0
-    opp = con.opposite(st.faces)[eid]
+        return np.zeros(0, np.int64)
     vf, start = _vertex_faces(st.faces, nv)
+    f = st.faces
+    normals = _cross3(st.x[f[:, 1]] - st.x[f[:, 0]], st.x[f[:, 2]] - st.x[f[:, 0]])
+    ok = _collapse_valid(st, a, b, con.opposite(f)[eid], vf, start, normals, margin)
+    a, b = a[ok], b[ok]
+    if len(a) == 0:
+        return np.zeros(0, np.int64)
     ra, pa = _expand(start, a)
     rb, pb = _expand(start, b)
     claim_rep, claim_face = np.concatenate([ra, rb]), vf[np.concatenate([pa, pb])]
-    claims = _Claims(claim_rep, claim_face)
-    alive = np.ones(len(a), bool)
-    taken = np.zeros(len(st.faces), bool)
-    won = []
-    for _ in range(rounds):
-        pick = _greedy_independent(np.nonzero(alive)[0], claims)
-        if len(pick) == 0:
-            break
-        ok = _collapse_valid(st, a[pick], b[pick], opp[pick], vf, start, margin)
-        alive[pick] = False
-        won.append(pick[ok])
-        if ok.all():                                  # then every live candidate is blocked
-            break
-        taken[claim_face[np.isin(claim_rep, pick[ok])]] = True
-        alive &= np.bincount(claim_rep[taken[claim_face]], minlength=len(a)) == 0
-    w = np.concatenate(won) if won else np.zeros(0, np.int64)
-    if len(w) == 0:
-        return 0
-    a, b = a[w], b[w]
+    win = _greedy_independent(np.arange(len(a)), _Claims(claim_rep, claim_face))
+    st.touch(claim_face[np.isin(claim_rep, win)])                  # winners' and losers' stars
+    a, b = a[win], b[win]
     remap = np.arange(nv)
     remap[a] = b
     faces = remap[st.faces]
@@ -581,9 +596,14 @@ def _collapse_sweep(st: _State, margin: float, rounds: int = 8) -> int:
     keepv = np.ones(nv, bool)
     keepv[a] = False
     newid = np.cumsum(keepv) - 1
-    st.faces = newid[faces[keepf]]
+    kept_b = np.zeros(nv, bool)
+    kept_b[b] = True
+    faces = faces[keepf]
+    changed = np.nonzero(kept_b[faces].any(axis=1))[0]
+    st.faces = newid[faces]
     st.x, st.u, st.v, st.R, st.src = st.x[keepv], st.u[keepv], st.v[keepv], st.R[keepv], st.src[keepv]
-    return len(a)
+    st.dirty = st.dirty[keepv]
+    return changed
 
 
 # ---------------------------------------------------------------- remesh
@@ -632,28 +652,30 @@ def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: 
         raise ValueError("remesh needs a valid material-space mesh: " + "; ".join(problems))
     R = np.asarray(R, np.float64)
     st = _State(mesh.x.copy(), mesh.u.copy(), mesh.v.copy(), R.copy(),
-                np.arange(mesh.vertex_count), mesh.faces.copy())
+                np.arange(mesh.vertex_count), mesh.faces.copy(), np.ones(mesh.vertex_count, bool))
     rep = RemeshReport()
     rep.flips += _flip_until_delaunay(st)
 
     def split_phase() -> int:
         done = 0
         for _ in range(max_sweeps):
-            n = _split_sweep(st)
-            if n == 0:
+            nv = len(st.u)
+            changed = _split_sweep(st)
+            if nv == len(st.u):
                 break
-            done += n
-            rep.flips += _flip_until_delaunay(st)
+            done += len(st.u) - nv
+            rep.flips += _flip_until_delaunay(st, near=changed)
         return done
 
     def collapse_phase() -> int:
         done = 0
         for _ in range(max_sweeps):
-            n = _collapse_sweep(st, margin)
-            if n == 0:
+            nv = len(st.u)
+            changed = _collapse_sweep(st, margin)
+            if nv == len(st.u):
                 break
-            done += n
-            rep.flips += _flip_until_delaunay(st, guard=True)
+            done += nv - len(st.u)
+            rep.flips += _flip_until_delaunay(st, guard=True, near=changed)
         return done
 
     for _ in range(max_passes):
