@@ -327,9 +327,6 @@ class _Claims:
         self.faces = claim_face[srt].tolist()
         self.start = start.tolist()
 
-    def of(self, c: int) -> list:
-        return self.faces[self.start[c]:self.start[c + 1]]
-
 
 def _greedy_independent(order: np.ndarray, claims: _Claims, taken: set | None = None) -> np.ndarray:
     """Candidates taken greedily in `order` (best first), each only if none of the
