@@ -578,7 +578,9 @@ class LiveDemo:
         self._writer = None
         self.record_path = None
         # panel values: (current, applied); sliders apply when the mouse is released
-        self.ratios = list(getattr(self.sim, "ratios", PRESETS["1"]))
+        layers = getattr(self.sim, "layers", None)
+        self.ratios = list(getattr(layers, "ratios", PRESETS["1"]))
+        self.ratio_error = ""
         self.stiffness = 1.0
         self.substeps = int(self.sim.substeps)
         self._pending: set[str] = set()
@@ -698,8 +700,8 @@ class LiveDemo:
     def panel(self):
         sim, g = self.sim, self.gui
         with g.sub_window("knitsim", 0.0, 0.0, PANEL_W, 1.0) as w:
-            w.text(f"{self.fps:5.1f} fps   sim {self.last_sim_ms:5.1f} ms   "
-                   f"render {self.last_render_ms:5.1f} ms")
+            w.text(f"{self.fps:5.1f} fps")
+            w.text(f"sim {self.last_sim_ms:6.1f} ms  render {self.last_render_ms:6.1f} ms")
             w.text(f"{sim.particle_count} particles, {sim.garment.loop_count} loops")
             w.text(f"clip {sim.clip.name}  t {sim.clip_t:5.2f} s" + ("  (paused)" if self.paused else ""))
             sim.clip_playing = w.checkbox("play clip", sim.clip_playing)
@@ -716,6 +718,8 @@ class LiveDemo:
                 w.text("(layers not in this build)")
             for i, name in enumerate(("tight", "floating", "loose")):
                 self._slider(w, name, i)
+            if self.ratio_error:
+                w.text(self.ratio_error)
             counts = layer_counts(sim)
             if counts is not None:
                 w.text("vertices " + " / ".join(str(int(c)) for c in counts))
@@ -775,7 +779,11 @@ class LiveDemo:
         total = sum(self.ratios)
         self.ratios = [v / total for v in self.ratios] if total > 0 else list(PRESETS["1"])
         if hasattr(self.sim, "set_ratios"):
-            self.sim.set_ratios(tuple(self.ratios))
+            try:
+                self.sim.set_ratios(tuple(self.ratios))
+                self.ratio_error = ""
+            except ValueError as e:             # proportions the layer model refuses
+                self.ratio_error = str(e)
 
     # ---- recording
     def start_recording(self):
