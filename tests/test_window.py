@@ -96,7 +96,7 @@ def test_dragging_the_arm_poses_the_mannequin(display, tmp_path):
     import imageio.v3 as iio
     from knit.avatar import Avatar, Bone
     log, shot = tmp_path / "log.json", tmp_path / "shot.png"
-    proc = _start_demo(display, ["--max-frames", "110", "--size", "480x270", "--view", "surface",
+    proc = _start_demo(display, ["--max-frames", "2000", "--size", "480x270", "--view", "surface",
                                  "--log-json", str(log), "--screenshot", str(shot)])
     try:
         x, y, w, h = _window(display, proc)
@@ -115,13 +115,15 @@ def test_dragging_the_arm_poses_the_mannequin(display, tmp_path):
             time.sleep(0.12)
         time.sleep(2.0)
         xdo("mouseup", 1)
+        time.sleep(5.0)                                       # easing back, at any frame rate
+        xdo("key", "Escape")                                  # quits: log and screenshot written
         out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
     frames = json.loads(log.read_text())["frames"]
-    assert len(frames) == 110
+    assert 30 <= len(frames) < 2000                           # ended by Esc, not by the limit
     assert set(frames[0]) >= {"frame", "sim_ms", "render_ms", "fps", "pose", "layers"}
     z = np.array([f["pose"] for f in frames]).reshape(len(frames), 15, 3)[:, Bone.UPPERARM_L, 2]
     assert z.max() > 0.5                                      # lifted: the clip keeps z at 0
