@@ -104,19 +104,35 @@ def collide_particle(i, alpha, x, v, v_pred, plane0: ti.template(), plane1: ti.t
     """Keep particle i `margin` outside its contact planes, lerped to substep
     fraction alpha of the frame (bone motion interpolated across substeps):
     position projection, then the velocity relative to the body loses its
-    approaching normal part and Coulomb friction acts on the tangential part."""
+    approaching normal part and Coulomb friction acts on the tangential part.
+
+    A plane clearly out of reach is skipped before its normalisation (a sqrt and
+    a division, most of the cost): the normals are unit at the frame's start and
+    end, so the lerped normal is at most unit long and the unnormalised distance
+    s = n.x - c (lerped between the two ends' values, linear in alpha) is below
+    the true distance d wherever s > 0. Where s > 1.01 margin + 10 um (far above
+    the rounding of d) the plane cannot touch the particle; every other plane goes
+    through the full test, so results are bit for bit those without the skip.
+    s is computed from the ends' planes, not from the lerped q, so that the
+    compiler (fast math) cannot share terms with d and change its rounding."""
+    gap = 1.01 * margin + 1e-5
     for c in ti.static(range(N_PLANES)):
         q0 = plane0[i, c]
         if q0[3] > -1e8:                                   # a plane this frame
-            q = q0 + alpha * (plane1[i, c] - q0)
-            nrm = ti.Vector([q[0], q[1], q[2]])
-            inv = 1.0 / ti.max(nrm.norm(), 1e-12)          # a lerped normal is short
-            nrm *= inv
-            d = nrm.dot(x[i]) - q[3] * inv
-            if d < margin:
-                x[i] += (margin - d) * nrm
-                v[i] = contact_velocity(v[i], plane_v[i, c], nrm, friction)
-                v_pred[i] = contact_velocity(v_pred[i], plane_v[i, c], nrm, friction)
+            q1 = plane1[i, c]
+            xi = x[i]
+            s0 = q0[0] * xi[0] + q0[1] * xi[1] + q0[2] * xi[2] - q0[3]
+            s1 = q1[0] * xi[0] + q1[1] * xi[1] + q1[2] * xi[2] - q1[3]
+            if s0 + alpha * (s1 - s0) <= gap:              # else: out of reach
+                q = q0 + alpha * (plane1[i, c] - q0)
+                nrm = ti.Vector([q[0], q[1], q[2]])
+                inv = 1.0 / ti.max(nrm.norm(), 1e-12)      # a lerped normal is short
+                nrm *= inv
+                d = nrm.dot(x[i]) - q[3] * inv
+                if d < margin:
+                    x[i] += (margin - d) * nrm
+                    v[i] = contact_velocity(v[i], plane_v[i, c], nrm, friction)
+                    v_pred[i] = contact_velocity(v_pred[i], plane_v[i, c], nrm, friction)
 
 
 @ti.kernel
