@@ -50,7 +50,7 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None)
     both see the same machine load; the reported ratio is the median round's."""
     from tqdm import tqdm
     from knit.sim import KnitSim
-    sim = KnitSim(scene, clip, substeps=substeps)
+    sim = KnitSim(scene, clip, substeps=substeps, ratios=(1.0, 0.0, 0.0))   # full physics
     settle = scene.simulation.settle_frames
     quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
     for _ in tqdm(range(max(2, frames)), desc="bench core (settle + compile)", unit="frame",
@@ -78,6 +78,42 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None)
             "rounds": [{"ratio": r, "core_ms_per_frame": t * 1e3,
                         "peer_ns_per_particle_substep": p["ns_per_particle_substep"]}
                        for r, t, p in rounds]}
+
+
+def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None) -> dict:
+    """The hybrid frame against full physics on the same mesh and clip (issue 4's
+    speed target): two simulations, settled, then stepped alternately frame by
+    frame so both see the same machine load; the ratio is the median of the
+    per-frame ratios."""
+    from tqdm import tqdm
+    from knit.sim import KnitSim, StageTimes
+    quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
+    ratios = tuple(scene.layers.ratios)
+    full = KnitSim(scene, clip, substeps=substeps, ratios=(1.0, 0.0, 0.0))
+    hyb = KnitSim(scene, clip, substeps=substeps, ratios=ratios)
+    settle = max(2, scene.simulation.settle_frames)
+    for _ in tqdm(range(settle), desc="bench layers (settle + compile)", unit="frame",
+                  disable=quiet):
+        full.step()
+        hyb.step()
+    full.times, hyb.times = StageTimes(), StageTimes()
+    t_full, t_hyb = [], []
+    for _ in tqdm(range(max(1, frames)), desc="bench layers (full vs hybrid)", unit="frame",
+                  disable=quiet):
+        for sim, times in ((full, t_full), (hyb, t_hyb)):
+            t0 = time.perf_counter()
+            sim.step()
+            times.append(time.perf_counter() - t0)
+    t_full, t_hyb = np.array(t_full), np.array(t_hyb)
+    record = lambda sim, t: {"ms_per_frame": float(np.median(t) * 1e3),
+                             "stages_ms": sim.times.per_frame(), "substeps": sim.substeps,
+                             "layers": sim.layers.counts(), "particles": sim.particle_count}
+    return {"machine": machine(), "arch": arch, "ratios": list(ratios),
+            "vertices": full.vertex_count, "loops": full.garment.loop_count,
+            "frames": int(max(1, frames)), "full": record(full, t_full),
+            "hybrid": dict(record(hyb, t_hyb), physical_particles=int(hyb.layers.n_phys),
+                           self_collision=bool(hyb.layers.self_colliding)),
+            "ratio_hybrid_over_full": float(np.median(t_hyb / t_full))}
 
 
 def run_peer_process(particles: int, arch: str) -> dict:

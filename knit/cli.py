@@ -90,6 +90,20 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _ratios(text: str) -> tuple[float, float, float]:
+    """--ratios T,F,L: three non-negative shares summing to 1 (within 1e-6)."""
+    from knit.config import ratios_problem
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected three numbers tight,floating,loose such as 0.35,0.30,0.35, got {text!r}")
+    problem = ratios_problem(values)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{problem} ({text!r})")
+    return tuple(values)
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="knitsim", description="Real-time knitwear simulation on a moving mannequin.")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -102,13 +116,19 @@ def make_parser() -> argparse.ArgumentParser:
                         help="Taichi compute device; auto: CUDA if present, else CPU")
         sp.add_argument("--substeps", type=_positive_int, help="override the automatic substeps")
 
+    def layered(sp):
+        sp.add_argument("--ratios", type=_ratios, metavar="T,F,L",
+                        help="shares of the tight, floating and loose layers, summing to 1 "
+                             "(default: the scene's, 0.35,0.30,0.35; 1,0,0 is full physics)")
+
     def knit(sp):
         sp.add_argument("--pattern", help="stitch chart: a name in assets/patterns/ or a file "
                                           "(default: the scene's)")
 
     def look(sp):
-        sp.add_argument("--view", default="both", choices=["yarn", "surface", "both"],
-                        help="draw the yarn tubes, the garment surface, or both (default)")
+        sp.add_argument("--view", default="both", choices=["yarn", "surface", "both", "layers"],
+                        help="draw the yarn tubes, the garment surface, both (default), or "
+                             "the surface coloured by layer (tight blue, floating amber, loose red)")
         sp.add_argument("--yarn-budget", type=_positive_int, default=600_000,
                         help="triangles of yarn tube per frame (level of detail)")
 
@@ -121,6 +141,7 @@ def make_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="live window with a display, else a headless video")
     common(d)
+    layered(d)
     knit(d)
     look(d)
     video(d, "out/demo.mp4")
@@ -132,11 +153,13 @@ def make_parser() -> argparse.ArgumentParser:
                                       "layers) to this JSON file on exit")
     e = sub.add_parser("export", help="render a headless video or image sequence")
     common(e)
+    layered(e)
     knit(e)
     look(e)
     video(e, "out/export.mp4")
     m = sub.add_parser("mesh", help="export the yarn, garment surface or body mesh of a frame")
     common(m)
+    layered(m)
     knit(m)
     m.add_argument("--what", default="yarn", choices=["yarn", "surface", "body"])
     m.add_argument("--out", required=True, help="output .obj, .ply or .glb")
@@ -144,16 +167,21 @@ def make_parser() -> argparse.ArgumentParser:
                    help="frame to export (0: the garment at rest on the body)")
     y = sub.add_parser("yarn", help="export the yarn centrelines of a frame as .npz")
     common(y)
+    layered(y)
     knit(y)
     y.add_argument("--out", required=True, help="output .npz")
     y.add_argument("--frame", type=_non_negative_int, default=0,
                    help="frame to export (0: the garment at rest on the body)")
     i = sub.add_parser("info", help="counts and time step of a scene")
     common(i)
+    layered(i)
     i.add_argument("--json", action="store_true", help="print JSON")
     b = sub.add_parser("bench", help="measure speed")
     common(b)
-    b.add_argument("--suite", default="core", choices=["core"], help="what to measure")
+    layered(b)
+    b.add_argument("--suite", default="core", choices=["core", "layers"],
+                   help="core: full physics against Taichi's cloth demo; layers: the "
+                        "hybrid frame against full physics on the same mesh")
     b.add_argument("--out", default="out/bench", help="folder for bench.json")
     b.add_argument("--frames", type=_positive_int, default=30, help="frames to time")
     from knit import stability
@@ -196,6 +224,8 @@ def _load(args):
     clip = load_clip(args.motion or scene.motion)
     if getattr(args, "pattern", None):
         scene.pattern = args.pattern
+    if getattr(args, "ratios", None):
+        scene.layers.ratios = list(args.ratios)
     if hasattr(args, "pattern"):
         from knit.chart import pattern_chart
         args.chart = pattern_chart(scene.pattern)
@@ -357,6 +387,8 @@ def cmd_bench(args) -> int:
         raise OutputError(f"{out}: exists and is not a folder")
     actual = init_taichi(args.arch)
     out.mkdir(parents=True, exist_ok=True)
+    if args.suite == "layers":
+        return _bench_layers(args, scene, clip, out, actual.name)
     from knit.bench import run_core
     result = run_core(scene, clip, frames=args.frames, arch=actual.name, substeps=args.substeps)
     from knit.export import atomic_write
@@ -375,11 +407,31 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _bench_layers(args, scene, clip, out: Path, arch: str) -> int:
+    from knit.bench import run_layers
+    from knit.export import atomic_write
+    r = run_layers(scene, clip, frames=args.frames, arch=arch, substeps=args.substeps)
+    atomic_write(out / "bench_layers.json", lambda p: p.write_text(json.dumps(r, indent=2)))
+    f, h = r["full"], r["hybrid"]
+    st = h["stages_ms"]
+    lay = h["layers"]
+    print(f"full physics: {f['particles']} particles, {f['substeps']} substeps, "
+          f"{f['ms_per_frame']:.1f} ms/frame")
+    print(f"hybrid {','.join(f'{x:g}' for x in r['ratios'])} (tight {lay['tight']}, floating "
+          f"{lay['floating']}, loose {lay['loose']} vertices; {h['physical_particles']} physical "
+          f"particles, {h['substeps']} substeps): {h['ms_per_frame']:.1f} ms/frame = physics "
+          f"{st['physics']:.1f} + near-rigid {st['near_rigid']:.1f} + layers {st['layers']:.1f} "
+          f"+ pose {st['pose']:.1f}")
+    print(f"ratio hybrid/full: {r['ratio_hybrid_over_full']:.2f}  -> {out / 'bench_layers.json'}")
+    return 0
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     from knit.chart import ChartError
     from knit.config import SceneError
     from knit.export import OutputError
+    from knit.guard import SimulationError
     from knit.motion import MotionError
     try:
         parser = make_parser()
@@ -403,6 +455,9 @@ def main(argv=None) -> int:
     except (UsageError, SceneError, MotionError, OutputError, ChartError) as e:
         print(f"knitsim: error: {e}", file=sys.stderr)
         return 2
+    except SimulationError as e:           # the runtime guard gave up: nothing was written
+        print(f"knitsim: error: simulation unstable: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("knitsim: interrupted", file=sys.stderr)
         return 130

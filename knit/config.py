@@ -91,6 +91,25 @@ class Simulation:
 
 
 @dataclass(kw_only=True)
+class Layers:
+    """The hybrid model's layers (paper section 2.3, DESIGN.md parts 5, 6 and 8)."""
+    ratios: list = field(default_factory=lambda: [0.35, 0.30, 0.35])  # tight, floating, loose
+                                    # shares of the vertices; sum 1; [1, 0, 0] = full physics
+    weight: float = 0.5             # a in sigma = a G/G_max + (1 - a) D/D_max
+    redivide_every: int = 30        # frames K between re-divisions
+    hysteresis: float = 0.02        # share of the vertex ranks a label must move past its
+                                    # boundary before it changes (no flicker)
+    window: int = 60                # frames, sliding window of the online dynamic data
+    min_island: int = 16            # vertices; smaller patches of one layer are absorbed
+    near_rigid_iterations: int = 12  # Jacobi sweeps of the floating solve per frame
+    guide_weight: float = 0.3       # pull toward the body-driven guide, relative to the
+                                    # vertex's summed edge stiffness
+    self_collision: bool = True     # particle repulsion within the loose layer
+    self_collision_stiffness: float = 5.0  # N/m, penalty per pair
+    calibration_frames: int = 0     # full-physics frames gathered; 0 = settle + one clip
+
+
+@dataclass(kw_only=True)
 class Render:
     """Picture."""
     width: int = 960                # px
@@ -114,21 +133,24 @@ class Scene:
     ease: Ease = field(default_factory=Ease)
     material: Material = field(default_factory=Material)
     simulation: Simulation = field(default_factory=Simulation)
+    layers: Layers = field(default_factory=Layers)
     render: Render = field(default_factory=Render)
     path: str = ""                  # where it was read from (not a TOML key)
 
 
 _SECTIONS = {"mannequin": Mannequin, "gauge": Gauge, "ease": Ease,
-             "material": Material, "simulation": Simulation, "render": Render}
+             "material": Material, "simulation": Simulation, "layers": Layers, "render": Render}
 
 # Keys that may be zero; every other number must be > 0.
 _MAY_BE_ZERO = {"ease.neck", "ease.bust", "ease.waist", "ease.hip", "ease.upper_arm",
                 "ease.elbow", "ease.wrist", "material.shear", "material.bending",
                 "material.damping", "material.air_damping", "material.friction",
                 "simulation.substeps", "simulation.gravity", "simulation.collision_margin",
-                "simulation.settle_frames", "render.fov"}
+                "simulation.settle_frames", "render.fov", "layers.weight",
+                "layers.hysteresis", "layers.min_island", "layers.near_rigid_iterations",
+                "layers.self_collision_stiffness", "layers.calibration_frames"}
 _VECTORS = {"render.camera_position", "render.camera_lookat", "render.background",
-            "render.garment_color", "render.body_color"}
+            "render.garment_color", "render.body_color", "layers.ratios"}
 
 
 def _check_value(where: str, key: str, default, value):
@@ -143,6 +165,10 @@ def _check_value(where: str, key: str, default, value):
         if key.endswith("color") or key.endswith("background"):
             if not all(0.0 <= x <= 1.0 for x in value):
                 raise SceneError(f"{where}: {key}: colour components must be in [0, 1]")
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise SceneError(f"{where}: {key}: expected true or false, got {value!r}")
         return value
     if isinstance(default, str):
         if not isinstance(value, str) or not value:
@@ -165,6 +191,20 @@ def _check_value(where: str, key: str, default, value):
     return type(default)(value)
 
 
+def ratios_problem(ratios) -> str:
+    """'' if (tight, floating, loose) are three non-negative shares summing to 1
+    (within 1e-6), else what is wrong."""
+    if len(ratios) != 3:
+        return f"expected three numbers tight,floating,loose, got {len(ratios)}"
+    if not all(math.isfinite(r) for r in ratios):
+        return "must be finite"
+    if min(ratios) < 0:
+        return f"must be non-negative, got {','.join(f'{r:g}' for r in ratios)}"
+    if abs(sum(ratios) - 1.0) > 1e-6:
+        return f"must sum to 1, got {sum(ratios):.6g}"
+    return ""
+
+
 def _check_relations(where: str, s: Scene) -> None:
     """Cross-key constraints a single value cannot show."""
     if s.simulation.safety > 1.0:
@@ -184,6 +224,13 @@ def _check_relations(where: str, s: Scene) -> None:
         raise SceneError(f"{where}: render: width and height must be 60-7680 by 60-4320 px")
     if s.render.width % 2 or s.render.height % 2:
         raise SceneError(f"{where}: render: width and height must be even (H.264 video)")
+    problem = ratios_problem(s.layers.ratios)
+    if problem:
+        raise SceneError(f"{where}: layers.ratios: {problem}")
+    if s.layers.weight > 1.0:
+        raise SceneError(f"{where}: layers.weight: must be <= 1, got {s.layers.weight}")
+    if s.layers.hysteresis >= 0.5:
+        raise SceneError(f"{where}: layers.hysteresis: must be < 0.5, got {s.layers.hysteresis}")
     if not (5.0 <= s.render.fov <= 120.0):
         raise SceneError(f"{where}: render.fov: must be between 5 and 120 degrees")
 

@@ -252,7 +252,7 @@ class ParticleModel:
         return self.a.to_numpy()[:self.particle_count]
 
 
-def stable_dt(mass, spring_ij, k, *, fixed=None, damping=0.0) -> float:
+def stable_dt(mass, spring_ij, k, *, fixed=None, damping=0.0, extra_k=0.0) -> float:
     """Largest dt (s) for which velocity Verlet stays stable, from a Gershgorin bound.
 
     Undamped: min_i sqrt(2 m_i / sum_j k_ij). Why: Gershgorin on M^-1 K (K is
@@ -266,6 +266,9 @@ def stable_dt(mass, spring_ij, k, *, fixed=None, damping=0.0) -> float:
     bounding w^2 and g = 2 sum_j c_ij / m_i by Gershgorin likewise gives the
     root returned. Exact per mode when c is proportional to k; otherwise a
     safe estimate.
+
+    extra_k (N/m) is added to every particle's stiffness sum: contact
+    penalties that may switch on during a step (self-collision).
     """
     mass = np.asarray(mass, np.float64)
     ij = np.asarray(spring_ij, np.int64).reshape(-1, 2)
@@ -273,7 +276,7 @@ def stable_dt(mass, spring_ij, k, *, fixed=None, damping=0.0) -> float:
     free = np.ones(n, bool) if fixed is None else ~np.asarray(fixed, bool)
     k = np.broadcast_to(np.asarray(k, np.float64), (len(ij),))
     c = np.broadcast_to(np.asarray(damping, np.float64), (len(ij),))
-    ksum = np.bincount(ij.ravel(), weights=np.repeat(k, 2), minlength=n)
+    ksum = np.bincount(ij.ravel(), weights=np.repeat(k, 2), minlength=n) + float(extra_k)
     csum = np.bincount(ij.ravel(), weights=np.repeat(c, 2), minlength=n)
     if not np.any(free):
         return math.inf

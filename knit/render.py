@@ -7,7 +7,8 @@ our kernels and passed in, so GGUI runs no normals kernel of its own.
 Views: `surface` draws the body and the garment's outer particle layer;
 `both` draws the body, the inner layer (the fabric behind the loops) and the
 yarn tubes; `yarn` draws the body and the yarn, and the inner layer only
-where the level of detail leaves loops undrawn.
+where the level of detail leaves loops undrawn; `layers` draws the outer
+layer coloured by the hybrid model's layer (LAYER_COLORS).
 """
 from __future__ import annotations
 
@@ -17,7 +18,13 @@ import taichi as ti
 from knit.config import Render
 from ti_kernels import render_buffers as rb
 
-VIEWS = ("both", "surface", "yarn")
+VIEWS = ("both", "surface", "yarn", "layers")
+
+# Colours of the layers view, by knit.layers label: tight, floating, loose.
+LAYER_COLORS = np.array([[0.20, 0.45, 0.85],     # tight: blue, held by the body
+                         [0.95, 0.75, 0.20],     # floating: amber, near-rigid
+                         [0.80, 0.22, 0.25]],    # loose: red, folds
+                        np.float32)
 
 
 class Renderer:
@@ -56,12 +63,8 @@ class Renderer:
             self.indices = ti.field(ti.i32, shape=3 * self.n_prefix_faces)
         self._prefix_idx = ti.field(ti.i32, shape=3 * self.n_prefix_faces)   # staging
         self._body_field = ti.Vector.field(3, ti.f32, shape=n_body)           # m, skinned body
-        col = np.empty((n, 3), np.float32)
-        col[:n_body] = cfg.body_color
-        col[n_body:] = garment_colors
-        staging = ti.Vector.field(3, ti.f32, shape=n)
-        staging.from_numpy(col)
-        rb.copy_vectors(staging, n, self.colors)
+        self._color_staging = ti.Vector.field(3, ti.f32, shape=n)
+        self.set_garment_colors(garment_colors)
         self.set_surface_faces(np.ones(len(garment_faces), bool))
         self.window = ti.ui.Window(title, self.size, show_window=show_window, vsync=show_window)
         self.canvas = self.window.get_canvas()
@@ -71,6 +74,15 @@ class Renderer:
         self.camera.lookat(*cfg.camera_lookat)
         self.camera.up(0.0, 1.0, 0.0)
         self.camera.fov(cfg.fov)
+
+    def set_garment_colors(self, garment_colors: np.ndarray):
+        """Per-vertex colours (Vg, 3) in [0, 1] of the garment surface (the body's stay)."""
+        n = self.n_body + self.n_garment
+        col = np.empty((n, 3), np.float32)
+        col[:self.n_body] = self.cfg.body_color
+        col[self.n_body:] = garment_colors
+        self._color_staging.from_numpy(col)
+        rb.copy_vectors(self._color_staging, n, self.colors)
 
     def set_surface_faces(self, keep: np.ndarray):
         """Draw only the garment triangles where keep (F,) is true; the others
@@ -82,7 +94,7 @@ class Renderer:
     @property
     def surface_layer(self) -> int:
         """0: the inner particle layer (under the yarn), 1: the outer one."""
-        return 1 if self.view == "surface" else 0
+        return 1 if self.view in ("surface", "layers") else 0
 
     def update(self, body_vertices: np.ndarray, particles_x, camera_pos=None):
         """Fill the buffers: body from numpy skinning, garment surface and yarn

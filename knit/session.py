@@ -32,7 +32,7 @@ class Session:
         g = self.sim.garment
         self.yarn = None
         self.chart_name = chart.name if chart is not None else scene.pattern
-        if view != "surface":
+        if view not in ("surface", "layers"):
             self.yarn = self._yarn(chart)
         self.renderer = Renderer(scene.render, body_F, len(body_V), g.faces, g.vertex_count,
                                  garment_colors(self.sim, scene.render.garment_color),
@@ -40,6 +40,7 @@ class Session:
                                  title=f"knitsim - {scene.name}", view=view, yarn=self.yarn)
         self._render_ms = 0.0
         self._rendered = 0
+        self._layers_drawn = None      # the layers' version the layers view's colours show
 
     def _yarn(self, chart=None):
         """YarnGeometry for a chart (default: the scene's), with the body and
@@ -77,8 +78,17 @@ class Session:
     def advance(self):
         self.sim.step()
 
+    def _layer_colors(self):
+        """The layers view: recolour the garment when the layers were re-divided."""
+        from knit.render import LAYER_COLORS
+        h = self.sim.layers
+        if self.renderer.view == "layers" and self._layers_drawn != h.version:
+            self.renderer.set_garment_colors(LAYER_COLORS[h.labels])
+            self._layers_drawn = h.version
+
     def draw(self):
         t0 = time.perf_counter()
+        self._layer_colors()
         cam = self.renderer.camera.curr_position
         self.renderer.update(self.sim.body_vertices(), self.sim.model.x,
                              camera_pos=(float(cam[0]), float(cam[1]), float(cam[2])))

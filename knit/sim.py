@@ -22,11 +22,14 @@ from knit.avatar import Avatar, clamp_pose
 from knit.config import Scene
 from knit.cuboid import build_cuboid
 from knit.garment import Garment, build_garment
+from knit.guard import MAX_HALVINGS, COOLDOWN_FRAMES, Guard, SimulationError
+from knit.hybrid import SC_MAX_PAIRS, HybridLayers, single_layer, splits
 from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
 from ti_kernels.collision import N_PLANES, max_penetration, select_contacts
-from ti_kernels.garment_step import garment_substeps
+from ti_kernels.garment_step import garment_substeps, hybrid_substeps
+from ti_kernels.self_collision import extra_stiffness
 
 UNROLL = 4   # substeps per kernel launch
 
@@ -40,12 +43,17 @@ def smoothstep(x: float) -> float:
 class StageTimes:
     """Wall-clock ms spent per stage, accumulated over frames."""
     pose: float = 0.0
-    physics: float = 0.0
+    physics: float = 0.0          # substeps (tight + loose layers, or everything)
+    near_rigid: float = 0.0       # guides and the floating layer's solve
+    layers: float = 0.0           # dynamic data and re-division
+    guard: float = 0.0            # snapshot and health check
     frames: int = 0
 
     def per_frame(self) -> dict:
         n = max(self.frames, 1)
-        return {"pose": self.pose / n, "physics": self.physics / n}
+        return {"pose": self.pose / n, "physics": self.physics / n,
+                "near_rigid": self.near_rigid / n, "layers": self.layers / n,
+                "guard": self.guard / n}
 
 
 class Proxy:
@@ -94,7 +102,8 @@ class Proxy:
 class KnitSim:
     """A garment on a moving mannequin. Build once; `step()` per frame."""
 
-    def __init__(self, scene: Scene, clip: Clip | str | None = None, *, substeps: int | None = None):
+    def __init__(self, scene: Scene, clip: Clip | str | None = None, *, substeps: int | None = None,
+                 ratios=None, calibrate: bool = True):
         self.scene = scene
         self.avatar = Avatar(scene.mannequin)
         self.clip = clip if isinstance(clip, Clip) else load_clip(clip or scene.motion)
@@ -105,11 +114,17 @@ class KnitSim:
         self.model.refill(self.builder)
         self.rest_x = arrays.x.copy()
         self.frame_dt = 1.0 / scene.simulation.fps
+        lay = scene.layers
+        r = lay.ratios if ratios is None else ratios
+        extra = (extra_stiffness(lay.self_collision_stiffness, SC_MAX_PAIRS)
+                 if lay.self_collision and r[2] > 0 else 0.0)
         self.dt_bound = stable_dt(arrays.mass, arrays.spring_ij, arrays.spring_k,
-                                  damping=scene.material.damping)
+                                  damping=scene.material.damping, extra_k=extra)
         self.substeps = substeps or scene.simulation.substeps or substeps_for(
             self.frame_dt, self.dt_bound, scene.simulation.safety)
         self.dt = self.frame_dt / self.substeps
+        self.base_substeps = self.substeps       # the guard halves the step from this
+        self.guard = Guard(self.model, float(np.sum(arrays.mass)))
         self.proxy = Proxy(len(self.avatar.proxy_bone))
         # contact planes per particle and frame, (N, N_PLANES): vec4 (normal, offset m) at
         # the frame start and end, and the body's velocity there (vec3 m/s)
@@ -121,7 +136,15 @@ class KnitSim:
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
         self.pose_offset = np.zeros((self.avatar.bone_count, 3))  # rad, added to the clip pose
+        self.layers = None
         self.reset()
+        self.layers = HybridLayers(self, scene.layers.ratios if ratios is None else ratios)
+        if splits(self.layers.ratios):
+            if calibrate:
+                self.layers.calibrate()
+            self.layers.divide(hysteresis=False)
+        elif self.layers.active:
+            self.layers.set_labels(self.layers.labels)
 
     # ---- counts
     @property
@@ -162,11 +185,14 @@ class KnitSim:
         self.frame = 0
         self.clip_t = 0.0            # s into the clip after the settle frames
         self.clip_playing = True     # False: the clip holds its pose, physics runs on
+        self.guard.last_energy = 0.0
         self.model.set_state(x=self.rest_x, v=np.zeros_like(self.rest_x))
         self.model.a_source = None
         self.proxy.reset()
         self.pose, self.root = self.pose_at(0)
         self.proxy.begin_frame(*self.proxy_state())
+        if self.layers is not None and self.layers.active:
+            self.layers.set_labels(self.layers.labels)     # reference shape: the rest state
 
     def proxy_state(self):
         """(a, b, ra, rb, bone matrix per primitive) of the proxy in the current pose."""
@@ -176,20 +202,70 @@ class KnitSim:
 
     # ---- one frame
     def step(self):
-        """Advance one frame: pose, then the physics substeps."""
+        """Advance one frame: pose, then the physics substeps (and, in the hybrid,
+        the floating layer), checked by the runtime guard (knit.guard): a bad
+        frame is rolled back and run again at half the step, up to
+        MAX_HALVINGS times, else SimulationError."""
         t0 = time.perf_counter()
         self.frame += 1
         if self.frame > self.scene.simulation.settle_frames and self.clip_playing:
             self.clip_t += self.frame_dt
         self.pose, self.root = self.pose_at(self.frame, self.clip_t)
         self.proxy.begin_frame(*self.proxy_state())
+        hybrid = self.layers is not None and self.layers.active
+        g = self.guard
+        t_phys = t_rigid = t_guard = 0.0
+        rolled_back = False
         t1 = time.perf_counter()
-        self.substep_all()
-        ti.sync()
-        t2 = time.perf_counter()
+        g.save()
+        t_guard += time.perf_counter() - t1
+        while True:
+            ta = time.perf_counter()
+            self.substep_all()
+            ti.sync()
+            tb = time.perf_counter()
+            if hybrid:
+                self.layers.end_frame()
+                ti.sync()
+            tc = time.perf_counter()
+            problem = g.check()
+            td = time.perf_counter()
+            t_phys += tb - ta
+            t_rigid += tc - tb
+            t_guard += td - tc
+            if not problem:
+                break
+            g.restore()
+            if g.halvings >= MAX_HALVINGS:
+                raise SimulationError(f"frame {self.frame}: {problem}, still after halving "
+                                      f"the step {MAX_HALVINGS} times")
+            if not rolled_back:
+                g.recoveries += 1
+                rolled_back = True
+            g.halvings += 1
+            g.good_frames = 0
+            self._set_substeps(self.base_substeps << g.halvings)
+            g.warn(problem, self.frame, self.substeps)
+        if g.halvings:
+            g.good_frames += 1
+            if g.good_frames >= COOLDOWN_FRAMES:      # try the original step again
+                g.halvings = 0
+                self._set_substeps(self.base_substeps)
+        t4 = time.perf_counter()
+        if hybrid:
+            self.layers.after_frame()
+            ti.sync()
+        t5 = time.perf_counter()
         self.times.pose += (t1 - t0) * 1e3
-        self.times.physics += (t2 - t1) * 1e3
+        self.times.physics += t_phys * 1e3
+        self.times.near_rigid += t_rigid * 1e3
+        self.times.guard += t_guard * 1e3
+        self.times.layers += (t5 - t4) * 1e3
         self.times.frames += 1
+
+    def _set_substeps(self, substeps: int):
+        self.substeps = int(substeps)
+        self.dt = self.frame_dt / self.substeps
 
     def substep_all(self):
         """All substeps of one frame, UNROLL per launch."""
@@ -200,6 +276,9 @@ class KnitSim:
         select_contacts(m.x, m.v, m.particle_count, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb,
                         p.move_r, p.move_t, p.n, sim.collision_margin, self.frame_dt,
                         self.plane0, self.plane1, self.plane_v)
+        if self.layers is not None and self.layers.active:
+            self._hybrid_substeps(decay)
+            return
         s = 0
         while s < self.substeps:
             steps = UNROLL if self.substeps - s >= UNROLL else 1
@@ -209,6 +288,57 @@ class KnitSim:
                              mat.friction, s, 1.0 / self.substeps, steps,
                              m.x, m.v, m.a, m.v_pred)
             s += steps
+
+    def _hybrid_substeps(self, decay: float):
+        """The physical layers' substeps; the floating layer slides to its guides."""
+        m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
+        h.begin_frame()
+        sc = h.sc if h.sc is not None else self._no_pairs()
+        s = 0
+        while s < self.substeps:
+            steps = UNROLL if self.substeps - s >= UNROLL else 1
+            hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+                            h.floating, m.particle_count, h.x_start, h.x_goal,
+                            self.gravity, mat.damping, self.dt, decay,
+                            self.plane0, self.plane1, self.plane_v, sim.collision_margin,
+                            mat.friction, s, 1.0 / self.substeps, steps,
+                            h.self_colliding, sc.pair_count, sc.pair_other, h.sc_thickness,
+                            self.scene.layers.self_collision_stiffness,
+                            m.x, m.v, m.a, m.v_pred)
+            s += steps
+
+    def _no_pairs(self):
+        """Stand-in pair lists when self-collision is off (never read: the
+        kernel's self_collide flag is static)."""
+        if not hasattr(self, "_empty_sc"):
+            class _Empty:
+                pair_count = ti.field(ti.i32, shape=1)
+                pair_other = ti.field(ti.i32, shape=(1, 1))
+            self._empty_sc = _Empty()
+        return self._empty_sc
+
+    # ---- layers
+    @property
+    def layer_of_vertex(self) -> np.ndarray:
+        """(V,) int8: 0 tight, 1 floating, 2 loose (knit.layers)."""
+        return self.layers.labels
+
+    def set_ratios(self, ratios):
+        """Divide again in new proportions (tight, floating, loose), from the
+        dynamic data gathered so far (calibrating first if there is none)."""
+        from knit.config import ratios_problem
+        problem = ratios_problem(list(ratios))
+        if problem:
+            raise ValueError(f"ratios: {problem}")
+        h = self.layers
+        h.ratios = tuple(float(r) for r in ratios)
+        if splits(h.ratios):
+            if not np.any(h.dyn_D.to_numpy()):
+                h.calibrate()
+            h.divide(hysteresis=False)
+        else:
+            h.set_labels(np.full(h.V, single_layer(h.ratios), np.int8))
+        h.active = h.uses_layers()
 
     # ---- read-outs
     def body_vertices(self) -> np.ndarray:
@@ -224,7 +354,8 @@ class KnitSim:
         return {"loops": int(self.garment.loop_count), "vertices": int(self.vertex_count),
                 "particles": int(self.particle_count), "springs": int(self.spring_count),
                 "dt": float(self.dt), "substeps": int(self.substeps),
-                "bones": int(self.avatar.bone_count)}
+                "bones": int(self.avatar.bone_count),
+                "ratios": list(self.layers.ratios), "layers": self.layers.counts()}
 
     def set_stiffness_scale(self, s: float):
         """Scale the stretch and shear stiffness to `s` times the scene's (the
@@ -251,3 +382,5 @@ class KnitSim:
                                   damping=mat.damping, **extra)
         self.substeps = substeps_for(self.frame_dt, self.dt_bound, self.scene.simulation.safety)
         self.dt = self.frame_dt / self.substeps
+        self.base_substeps = self.substeps
+        self.guard.halvings = 0

@@ -23,9 +23,28 @@ def test_info_json_matches_the_scene():
     r = run("info", "--json", "--scene", PREVIEW)
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)                # stdout is the JSON and nothing else
-    assert set(info) == {"loops", "vertices", "particles", "springs", "dt", "substeps", "bones"}
+    assert set(info) == {"loops", "vertices", "particles", "springs", "dt", "substeps", "bones",
+                         "ratios", "layers"}
     assert info["particles"] == 2 * info["vertices"]
     assert info["dt"] * info["substeps"] == pytest.approx(1 / 30.0)
+    assert info["ratios"] == [0.35, 0.30, 0.35]                  # the default
+    assert sum(info["layers"].values()) == info["vertices"]
+    for name, share in zip(("tight", "floating", "loose"), info["ratios"]):
+        assert abs(info["layers"][name] / info["vertices"] - share) <= 0.02
+
+
+def test_info_ratios_sets_the_layers():
+    r = run("info", "--json", "--scene", PREVIEW, "--ratios", "1,0,0")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["layers"] == {"tight": info["vertices"], "floating": 0, "loose": 0}
+
+
+@pytest.mark.parametrize("value", ["0.5,0.5,0.5", "0.5,0.5", "a,b,c", "-0.2,0.6,0.6", "nan,0,1"])
+def test_bad_ratios_exit_2_naming_the_flag(value):
+    r = run("info", "--scene", PREVIEW, "--ratios", value)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "--ratios" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.parametrize("name, frames", [("clip.mp4", 6), ("clip.gif", 4), ("frames", 3)])

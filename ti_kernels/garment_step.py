@@ -10,6 +10,7 @@ import taichi as ti
 
 from ti_kernels.collision import collide_particle
 from ti_kernels.integrate import drift, kick
+from ti_kernels.self_collision import repulsion_force
 from ti_kernels.springs import particle_acceleration, vec3
 
 
@@ -32,3 +33,46 @@ def garment_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
         for i in range(n):
             kick(i, particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
                                           adj_rest, adj_k, gravity, damping), dt, decay, v, a)
+
+
+@ti.kernel
+def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
+                    adj_other: ti.template(), adj_rest: ti.template(), adj_k: ti.template(),
+                    floating: ti.template(), n: ti.i32,
+                    x_start: ti.template(), x_goal: ti.template(),
+                    gravity: vec3, damping: ti.f32, dt: ti.f32, decay: ti.f32,
+                    plane0: ti.template(), plane1: ti.template(), plane_v: ti.template(),
+                    margin: ti.f32, friction: ti.f32, s0: ti.i32, inv_total: ti.f32,
+                    steps: ti.template(), self_collide: ti.template(),
+                    pair_count: ti.template(), pair_other: ti.template(),
+                    sc_thickness: ti.f32, sc_k: ti.f32,
+                    # outputs: x, v, a, v_pred (in place)
+                    x: ti.template(), v: ti.template(), a: ti.template(), v_pred: ti.template()):
+    """`garment_substeps` for the physical layers only: particles with
+    floating[i] == 0 (tight and loose) as there; the floating ones slide from
+    x_start to their guide x_goal over the frame, a moving boundary (their
+    velocity the slide's, for the dashpots), and get no forces: the near-rigid
+    solve places them after the substeps (ti_kernels.near_rigid). A flag, not
+    an index list: looping over `order[k]` measured 20-25 % slower per
+    particle than the plain loop, even with the identity order.
+    With `self_collide` (static), particles with self-collision pairs this
+    frame (the loose layer's) add the pairs' repulsion (ti_kernels.self_collision)."""
+    for u in ti.static(range(steps)):
+        alpha = (s0 + u + 1) * inv_total
+        for i in range(n):
+            if floating[i] == 0:
+                drift(i, x, v, a, inv_mass, dt, v_pred)
+                if inv_mass[i] > 0.0:
+                    collide_particle(i, alpha, x, v, v_pred, plane0, plane1, plane_v, margin,
+                                     friction)
+            else:       # v = v_pred = the slide's velocity, set by predict_guides
+                x[i] = x_start[i] + alpha * (x_goal[i] - x_start[i])
+        for i in range(n):
+            if floating[i] == 0:
+                acc = particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
+                                            adj_rest, adj_k, gravity, damping)
+                if ti.static(self_collide):
+                    if pair_count[i] > 0:
+                        acc += inv_mass[i] * repulsion_force(i, x, v_pred, pair_count,
+                                                             pair_other, sc_thickness, sc_k, 0.0)
+                kick(i, acc, dt, decay, v, a)

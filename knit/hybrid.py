@@ -1,0 +1,260 @@
+"""The hybrid model's per-frame machinery: layers in Taichi fields, the
+calibration pass, online dynamic data and re-division (paper section 2.3).
+
+One frame of a hybrid `KnitSim` (DESIGN.md "One frame"):
+
+    pose -> proxy -> contact planes (all particles)
+      -> predict_guides            floating: where the body carries them
+      -> hybrid_substeps           tight + loose: Verlet + collision; floating slide
+      -> solve_near_rigid, finish_floating      floating: near-rigid, collision
+      -> sample_dynamic_data       G, D moving averages (sliding window)
+      -> every K frames: divide    region factor -> labels, with hysteresis
+
+Fields, allocated once for the model's capacity (never re-created):
+  order     (N,) i32      physical particle ids (ascending), then floating ones
+  floating  (N,) i32      1 for a floating particle (the substep kernel's flag)
+  x_start   (N,) vec3 m   floating particles at the frame start
+  x_goal    (N,) vec3 m   their guides at the frame end
+  x_tmp     (N,) vec3 m   Jacobi scratch
+  x_drift   (N,) vec3 m   floating: last frame's displacement beyond the bones' move
+  ref_len   (L,) f32 m    CSR edge lengths at the last division
+  dyn_G, dyn_D, dyn_D2 (V,) f32   dynamic data (see knit.layers)
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import taichi as ti
+
+from knit import layers as L
+from ti_kernels.layers import sample_dynamic_data
+from ti_kernels.self_collision import SelfCollision, extra_stiffness
+from ti_kernels.near_rigid import (capture_reference_lengths, edge_residual,
+                                   finish_floating, predict_guides, solve_near_rigid)
+
+GUIDE_BLEND = 0.02     # m, distance scale of the guide's blend between bones
+DRIFT_CARRY = 0.9      # share of the last frame's non-rigid displacement the guide predicts
+SC_MAX_PAIRS = 8       # self-collision partners per particle
+
+
+def self_collision_thickness(gauge) -> float:
+    """m, the loose layer's repulsion distance: the fabric thickness, but at
+    least 0.55 of a cell's diagonal, or a particle could slip through the
+    middle of another sheet's cell (particles repel only particles)."""
+    return max(gauge.thickness, 0.55 * float(np.hypot(gauge.wale_spacing, gauge.course_spacing)))
+
+
+def splits(ratios) -> bool:
+    """True when the ratios give more than one non-empty layer (a division is needed)."""
+    return sum(r > 0 for r in ratios) > 1
+
+
+def single_layer(ratios) -> int:
+    """The one layer of unsplit ratios (TIGHT for full physics)."""
+    return int(np.argmax(ratios))
+
+
+class HybridLayers:
+    """Layers of one KnitSim: labels, the floating solve and the dynamic data."""
+
+    def __init__(self, sim, ratios):
+        self.sim = sim
+        self.cfg = sim.scene.layers
+        self.ratios = tuple(float(r) for r in ratios)
+        g, m = sim.garment, sim.model
+        self.V = g.vertex_count
+        n, e = m.capacity_particles, m.capacity_entries
+        self.order = ti.field(ti.i32, shape=n)
+        self.floating = ti.field(ti.i32, shape=n)
+        self.x_start = ti.Vector.field(3, ti.f32, shape=n)
+        self.x_goal = ti.Vector.field(3, ti.f32, shape=n)
+        self.x_tmp = ti.Vector.field(3, ti.f32, shape=n)
+        self.x_drift = ti.Vector.field(3, ti.f32, shape=n)
+        self.ref_len = ti.field(ti.f32, shape=e)
+        V = max(self.V, 1)
+        self.dyn_G = ti.field(ti.f32, shape=V)
+        self.dyn_D = ti.field(ti.f32, shape=V)
+        self.dyn_D2 = ti.field(ti.f32, shape=V)
+        self.offset, self.nbr = L.vertex_adjacency(g.faces, self.V)
+        self.vadj_offset = ti.field(ti.i32, shape=self.V + 1)
+        self.vadj_nbr = ti.field(ti.i32, shape=max(len(self.nbr), 1))
+        self.vadj_offset.from_numpy(self.offset)
+        self.vadj_nbr.from_numpy(np.pad(self.nbr, (0, max(len(self.nbr), 1) - len(self.nbr))))
+        self.version = 0
+        self.n_phys = sim.particle_count
+        self.n_float = 0
+        self.calibration_path = None
+        # self-collision of the loose layer (allocated once, used while there is one)
+        self.sc = SelfCollision(n, SC_MAX_PAIRS) if self.cfg.self_collision else None
+        self.loose = ti.field(ti.i32, shape=n)       # (N,) 1 for a loose particle
+        self.rest_x = ti.Vector.field(3, ti.f32, shape=n)
+        rest = np.zeros((n, 3), np.float32)
+        rest[:len(sim.rest_x)] = sim.rest_x
+        self.rest_x.from_numpy(rest)
+        gauge = sim.scene.gauge
+        self.sc_thickness = self_collision_thickness(gauge)
+        self.sc_radius = 2.5 * self.sc_thickness         # pairs are kept for a frame
+        self.sc_exclude = 3.0 * max(gauge.wale_spacing, gauge.course_spacing)
+        self._set_order(np.full(self.V, single_layer(self.ratios), np.int8))
+        self.active = self.uses_layers()
+
+    def uses_layers(self) -> bool:
+        """Whether frames need the hybrid path (else: plain full physics)."""
+        return splits(self.ratios) or bool(np.any(self.labels != L.TIGHT))
+
+    @property
+    def self_colliding(self) -> bool:
+        """Self-collision is on and there is a loose layer."""
+        return self.sc is not None and self.n_loose > 0
+
+    def extra_stiffness(self) -> float:
+        """N/m the self-collision penalty may add to a particle (for the dt bound)."""
+        if self.sc is None or self.ratios[2] <= 0:
+            return 0.0
+        return extra_stiffness(self.cfg.self_collision_stiffness, SC_MAX_PAIRS)
+
+    # ---- labels -> fields
+    def _set_order(self, labels: np.ndarray):
+        V = self.V
+        lab_p = np.concatenate([labels, labels])          # inner = i, outer = V + i
+        phys = np.flatnonzero(lab_p != L.FLOATING)
+        flo = np.flatnonzero(lab_p == L.FLOATING)
+        order = np.zeros(self.order.shape[0], np.int32)
+        order[:len(phys)] = phys
+        order[len(phys):len(phys) + len(flo)] = flo
+        self.order.from_numpy(order)
+        flag = np.zeros(self.floating.shape[0], np.int32)
+        flag[flo] = 1
+        self.floating.from_numpy(flag)
+        flag[:] = 0
+        flag[np.flatnonzero(lab_p == L.LOOSE)] = 1
+        self.loose.from_numpy(flag)
+        self.n_loose = int(flag.sum())
+        self.n_phys, self.n_float = len(phys), len(flo)
+        self.labels = labels.astype(np.int8)
+        self.version += 1
+        assert len(lab_p) == 2 * V
+
+    def set_labels(self, labels: np.ndarray):
+        """Install a division: order, reference lengths of the current shape,
+        and accelerations for particles that become physical."""
+        m = self.sim.model
+        labels = np.asarray(labels, np.int8)
+        changed = np.concatenate([labels != self.labels] * 2)
+        self._set_order(labels)
+        capture_reference_lengths(m.x, m.particle_count, m.adj_offset, m.adj_other, self.ref_len)
+        if changed.any():                   # newly floating particles have no drift yet
+            drift = self.x_drift.to_numpy()
+            drift[:len(changed)][changed] = 0.0
+            self.x_drift.from_numpy(drift)
+        m.a_source = None
+
+    # ---- dynamic data
+    def dynamic_data(self):
+        """(G, D) per vertex, m: the gap and the detail (mean + standard deviation)."""
+        G = self.dyn_G.to_numpy()
+        Dm = self.dyn_D.to_numpy().astype(np.float64)
+        var = np.maximum(self.dyn_D2.to_numpy() - Dm * Dm, 0.0)
+        return G.astype(np.float64), Dm + np.sqrt(var)
+
+    def sample(self, rate: float):
+        s, p = self.sim, self.sim.proxy
+        sample_dynamic_data(s.model.x, self.V, self.vadj_offset, self.vadj_nbr, p.a1, p.b1,
+                            p.ra, p.rb, p.n, rate, self.dyn_G, self.dyn_D, self.dyn_D2)
+
+    def sigma(self) -> np.ndarray:
+        G, D = self.dynamic_data()
+        return L.region_factor(G, D, self.cfg.weight)
+
+    def divide(self, *, hysteresis: bool = True):
+        labels = L.divide(self.sigma(), self.ratios, self.offset, self.nbr,
+                          previous=self.labels if hysteresis and self.version > 1 else None,
+                          hysteresis=self.cfg.hysteresis if hysteresis else 0.0,
+                          min_island=self.cfg.min_island)
+        self.set_labels(labels)
+
+    def counts(self) -> dict:
+        return L.counts(self.labels)
+
+    # ---- calibration: full physics over the clip, cached on disk
+    def calibration_frames(self) -> int:
+        sim = self.sim
+        if self.cfg.calibration_frames:
+            return self.cfg.calibration_frames
+        return sim.scene.simulation.settle_frames + int(np.ceil(sim.clip.duration / sim.frame_dt))
+
+    def calibrate(self, progress: bool = True):
+        """Fill the dynamic data from the cache, or by a full-physics run over
+        the clip (then cached); leaves the simulation reset."""
+        sim = self.sim
+        frames = self.calibration_frames()
+        key = L.calibration_key(sim.scene, sim.clip, frames, self.V, sim.substeps)
+        cached = L.load_calibration(key, self.V)
+        if cached is None:
+            from tqdm import tqdm
+            quiet = not progress or os.environ.get("KNITSIM_PROGRESS") == "0"
+            was = self.active
+            self.active = False
+            self.dyn_G.fill(0.0), self.dyn_D.fill(0.0), self.dyn_D2.fill(0.0)
+            for k in tqdm(range(frames), desc="calibrating layers (full physics)",
+                          unit="frame", disable=quiet, file=sys.stderr):
+                sim.step()
+                self.sample(1.0 / (k + 1))
+            self.active = was
+            G, D, D2 = (f.to_numpy() for f in (self.dyn_G, self.dyn_D, self.dyn_D2))
+            self.calibration_path = L.save_calibration(key, G, D, D2)
+            sim.reset()
+        else:
+            for f, a in zip((self.dyn_G, self.dyn_D, self.dyn_D2), cached):
+                f.from_numpy(a)
+            self.calibration_path = L.cache_dir() / f"calibration-{key}.npz"
+
+    # ---- per frame (called by KnitSim.step)
+    def begin_frame(self):
+        s, p = self.sim, self.sim.proxy
+        if self.self_colliding:
+            self.sc.build_pairs(s.model.x, self.loose, s.model.particle_count, self.sc_radius,
+                                self.rest_x, self.sc_exclude)
+        predict_guides(self.order, self.n_phys, self.n_float, s.model.x, p.a0, p.b0, p.a1, p.ra,
+                       p.rb, p.move_r, p.move_t, p.n, GUIDE_BLEND, s.frame_dt, self.x_drift,
+                       DRIFT_CARRY, self.x_start,
+                       self.x_goal, s.model.v, s.model.v_pred)
+
+    def end_frame(self):
+        s, m, p, sim = self.sim, self.sim.model, self.sim.proxy, self.sim.scene.simulation
+        if self.n_float:
+            solve_near_rigid(self.order, self.n_phys, self.n_float, m.adj_offset, m.adj_other,
+                             m.adj_k, self.ref_len, self.x_goal, self.cfg.guide_weight,
+                             self.cfg.near_rigid_iterations, m.x, self.x_tmp)
+            finish_floating(self.order, self.n_phys, self.n_float, m.inv_mass, self.x_start,
+                            self.x_goal, s.frame_dt, DRIFT_CARRY, p.a1, p.b1, p.ra, p.rb, p.n,
+                            sim.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
+
+    def after_frame(self):
+        """Online dynamic data and the periodic re-division."""
+        self.sample(1.0 / max(self.cfg.window, 1))
+        if self.sim.frame % self.cfg.redivide_every == 0:
+            self.divide()
+
+    def edge_deviation(self) -> np.ndarray:
+        """|l - r| / r of every spring with both ends floating (numpy, for tests and charts)."""
+        m = self.sim.model
+        x = m.positions().astype(np.float64)
+        n = len(x)
+        off = m.adj_offset.to_numpy()[:n + 1]
+        other = m.adj_other.to_numpy()[:off[-1]]
+        k = m.adj_k.to_numpy()[:off[-1]]
+        ref = self.ref_len.to_numpy()[:off[-1]].astype(np.float64)
+        own = np.repeat(np.arange(n), np.diff(off))
+        fl = np.concatenate([self.labels == L.FLOATING] * 2)
+        s = (k > 0) & fl[own] & fl[other] & (ref > 0)
+        length = np.linalg.norm(x[own[s]] - x[other[s]], axis=1)
+        return np.abs(length - ref[s]) / ref[s]
+
+    def residual(self) -> float:
+        """Largest relative deviation of a floating edge from its reference length."""
+        m = self.sim.model
+        return float(edge_residual(self.order, self.n_phys, self.n_float, m.x, m.adj_offset,
+                                   m.adj_other, m.adj_k, self.ref_len))
