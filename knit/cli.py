@@ -186,6 +186,8 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=_positive_int, default=30, help="frames to time")
     from knit import stability
     stability.add_parser(sub)
+    from knit import illustrate
+    illustrate.add_parser(sub)
     return p
 
 
@@ -447,6 +449,9 @@ def main(argv=None) -> int:
         if args.command == "stability":
             from knit.stability import cmd as cmd_stability
             return cmd_stability(args)
+        if args.command == "illustrate":
+            from knit.illustrate import cmd as cmd_illustrate
+            return cmd_illustrate(args)
         if args.command == "mesh":
             return cmd_mesh(args)
         if args.command == "yarn":
