@@ -124,7 +124,7 @@ def _parse_row(line: str, file: str, ln: int) -> list:
     cells, i = [], 0
     while i < len(line):
         ch = line[i]
-        low = ch.lower()
+        low = ch.lower() if ch.isascii() else ch      # not the Kelvin sign U+212A -> 'k'
         if low in _LETTERS:
             cells.append(Cell(_LETTERS[low]))
             i += 1
@@ -161,6 +161,8 @@ def load_chart(path: str | Path) -> Chart:
         raise ChartError(where, 1, 1, "is a directory, not a chart file") from None
     except PermissionError:
         raise ChartError(where, 1, 1, "permission denied") from None
+    except OSError as e:                     # e.g. a path through a file (not a folder)
+        raise ChartError(where, 1, 1, f"cannot read ({e.strerror})") from None
     nul = raw.find(b"\x00")
     if nul >= 0:
         line, col = _position(raw, nul)

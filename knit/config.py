@@ -153,15 +153,38 @@ _VECTORS = {"render.camera_position", "render.camera_lookat", "render.background
             "render.garment_color", "render.body_color", "layers.ratios"}
 
 
+def _as_float(x) -> float:
+    """float(x), an integer too large for a float counting as inf (not finite)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf
+
+
+def _shown(value) -> str:
+    """repr(value), shortened: a TOML integer may have thousands of digits."""
+    try:
+        text = repr(value)
+    except ValueError:                       # int beyond sys.get_int_max_str_digits()
+        return "a huge integer"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _key(k: str) -> str:
+    """A TOML key as the message shows it: quoted where it is not plain text
+    (a quoted key may hold a newline)."""
+    return k if k.isprintable() and k.strip() == k and k else repr(k)
+
+
 def _check_value(where: str, key: str, default, value):
     """Type and range check of one leaf value; returns it converted."""
     if key in _VECTORS:
         if (not isinstance(value, list) or len(value) != 3
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)):
             raise SceneError(f"{where}: {key}: expected a list of 3 numbers, got {value!r}")
+        if not all(math.isfinite(_as_float(x)) for x in value):
+            raise SceneError(f"{where}: {key}: must be finite, got {_shown(value)}")
         value = [float(x) for x in value]
-        if not all(math.isfinite(x) for x in value):
-            raise SceneError(f"{where}: {key}: must be finite, got {value!r}")
         if key.endswith("color") or key.endswith("background"):
             if not all(0.0 <= x <= 1.0 for x in value):
                 raise SceneError(f"{where}: {key}: colour components must be in [0, 1]")
@@ -171,8 +194,9 @@ def _check_value(where: str, key: str, default, value):
             raise SceneError(f"{where}: {key}: expected true or false, got {value!r}")
         return value
     if isinstance(default, str):
-        if not isinstance(value, str) or not value:
-            raise SceneError(f"{where}: {key}: expected a non-empty string, got {value!r}")
+        if not isinstance(value, str) or not value or not value.isprintable():
+            raise SceneError(f"{where}: {key}: expected a non-empty one-line string, "
+                             f"got {_shown(value)}")
         return value
     if isinstance(default, bool) or isinstance(value, bool):
         raise SceneError(f"{where}: {key}: expected a number, got {value!r}")
@@ -181,8 +205,8 @@ def _check_value(where: str, key: str, default, value):
             raise SceneError(f"{where}: {key}: expected an integer, got {value!r}")
     elif not isinstance(value, (int, float)):
         raise SceneError(f"{where}: {key}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise SceneError(f"{where}: {key}: must be finite, got {value!r}")
+    if not math.isfinite(_as_float(value)):
+        raise SceneError(f"{where}: {key}: must be finite, got {_shown(value)}")
     if key in _MAY_BE_ZERO:
         if value < 0:
             raise SceneError(f"{where}: {key}: must be >= 0, got {value!r}")
@@ -248,13 +272,13 @@ def scene_from_dict(data: dict, where: str = "<scene>") -> Scene:
             sub = {}
             for k, v in value.items():
                 if k not in names:
-                    raise SceneError(f"{where}: {key}.{k}: unknown key")
+                    raise SceneError(f"{where}: {key}.{_key(k)}: unknown key")
                 sub[k] = _check_value(where, f"{key}.{k}", getattr(defaults, k), v)
             kwargs[key] = cls(**sub)
         elif key in ("name", "motion", "pattern"):
             kwargs[key] = _check_value(where, key, "", value)
         else:
-            raise SceneError(f"{where}: {key}: unknown key")
+            raise SceneError(f"{where}: {_key(key)}: unknown key")
     scene = Scene(**kwargs, path=where)
     _check_relations(where, scene)
     return scene
@@ -272,12 +296,16 @@ def load_scene(path: str | Path | None = None) -> Scene:
         raise SceneError(f"{where}: is a directory, not a scene file") from None
     except PermissionError:
         raise SceneError(f"{where}: permission denied") from None
+    except OSError as e:                     # e.g. a path through a file (not a folder)
+        raise SceneError(f"{where}: cannot read ({e.strerror})") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise SceneError(f"{where}: not a UTF-8 text file") from None
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
+    except RecursionError:
+        raise SceneError(f"{where}: TOML syntax: nested too deeply") from None
+    except ValueError as e:                  # TOMLDecodeError, or an integer of > 4300 digits
         raise SceneError(f"{where}: TOML syntax: {e}") from None
     return scene_from_dict(data, where)

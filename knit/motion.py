@@ -89,16 +89,24 @@ class Clip:
         return (values[(i + 1) % n] - values[i - 1]) / (t_next - t_prev)
 
 
+def _finite(x) -> bool:
+    """x is a finite number; an integer too large for a float is not."""
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
 def _vector3(where: str, key: str, value) -> list[float]:
     ok = (isinstance(value, list) and len(value) == 3
           and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value))
-    if not ok or not all(math.isfinite(x) for x in value):
+    if not ok or not all(_finite(x) for x in value):
         raise MotionError(f"{where}: {key}: expected a list of 3 finite numbers, got {value!r}")
     return [float(x) for x in value]
 
 
 def _number(where: str, key: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite(value):
         raise MotionError(f"{where}: {key}: expected a number, got {value!r}")
     return float(value)
 
@@ -121,6 +129,7 @@ def _parse_key(where: str, i: int, table, duration: float):
         elif name in _BONES:
             pose[_BONES[name]] = np.deg2rad(_vector3(where, f"key[{i}].{name}", value))
         else:
+            name = name if name.isprintable() else repr(name)
             raise MotionError(f"{where}: key[{i}].{name}: unknown bone "
                               f"(known: {', '.join(_BONES)}, root)")
     return t, pose, root
@@ -130,7 +139,8 @@ def clip_from_dict(data: dict, where: str = "<clip>", name: str = "clip") -> Cli
     """Validate a parsed TOML table into a Clip; raises MotionError."""
     for key in data:
         if key not in _TOP_KEYS:
-            raise MotionError(f"{where}: {key}: unknown key")
+            raise MotionError(f"{where}: {key!r}: unknown key" if not key.isprintable()
+                              else f"{where}: {key}: unknown key")
     if "duration" not in data:
         raise MotionError(f"{where}: duration: missing")
     duration = _number(where, "duration", data["duration"])
@@ -163,10 +173,14 @@ def load_clip(name_or_path: str | Path) -> Clip:
         raise MotionError(f"{where}: no such motion file{hint}") from None
     except PermissionError:
         raise MotionError(f"{where}: permission denied") from None
+    except OSError as e:                     # e.g. a path through a file (not a folder)
+        raise MotionError(f"{where}: cannot read ({e.strerror})") from None
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise MotionError(f"{where}: not a UTF-8 text file") from None
-    except tomllib.TOMLDecodeError as e:
+    except RecursionError:
+        raise MotionError(f"{where}: TOML syntax: nested too deeply") from None
+    except ValueError as e:                  # TOMLDecodeError, or an integer of > 4300 digits
         raise MotionError(f"{where}: TOML syntax: {e}") from None
     return clip_from_dict(data, where, path.stem)
