@@ -171,3 +171,151 @@ def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
     assert b["ratio_core_over_peer"] == pytest.approx(
         core["ns_per_particle_substep"] / peer["ns_per_particle_substep"])
     assert b["yarn"]["ms_per_frame"] > 0 and b["yarn"]["loops"] == core["loops"]
+
+
+# -- bad input, every class (issue 8 part 6): exit 2, one line naming the file or option
+# and what is wrong, no traceback, nothing written. In-process (knit.cli.main), since
+# every one of these fails before Taichi starts; the subprocess tests above cover the
+# same path through main.py.
+
+MOTION_OK = "duration = 1.0\n[[key]]\nt = 0.0\n"
+
+
+def _bad_input_files(tmp_path):
+    files = {
+        "syntax.toml": "[gauge\nwale_spacing = 0.01\n",
+        "unknown.toml": "[gauge]\nwale_spacin = 0.01\n",
+        "type.toml": "[gauge]\nwale_spacing = \"wide\"\n",
+        "range.toml": "[simulation]\nsafety = 3.0\n",
+        "vector.toml": "[render]\nbackground = [1, 2]\n",
+        "nonutf8.toml": b"name = \"\xff\"\n",
+        "m_syntax.toml": "duration = \n",
+        "m_bone.toml": MOTION_OK + "elbow_l = [0, 0, 0]\n",
+        "m_nokey.toml": "duration = 1.0\n",
+        "m_order.toml": MOTION_OK + "[[key]]\nt = 0.0\n",
+        "m_t.toml": "duration = 1.0\n[[key]]\nt = 1.5\n",
+        "c_binary.txt": b"kk\x00k\n",
+        "c_letter.txt": "kpz\n",
+        "afile": "not a folder\n",
+    }
+    for name, text in files.items():
+        p = tmp_path / name
+        p.write_bytes(text) if isinstance(text, bytes) else p.write_text(text)
+    (tmp_path / "adir.toml").mkdir()
+    return {k.replace(".", "_"): str(tmp_path / k) for k in list(files) + ["adir.toml"]} | {
+        "tmp": str(tmp_path), "missing": str(tmp_path / "none" / "such")}
+
+
+BAD_INPUT = [
+    # scene files: syntax, unknown keys, types, ranges, not a file, not text, unreadable
+    (["info", "--scene", "{syntax_toml}"], "{syntax_toml}: TOML syntax"),
+    (["info", "--scene", "{unknown_toml}"], "gauge.wale_spacin: unknown key"),
+    (["info", "--scene", "{type_toml}"], "gauge.wale_spacing: expected a number"),
+    (["info", "--scene", "{range_toml}"], "simulation.safety: must be <= 1"),
+    (["info", "--scene", "{vector_toml}"], "render.background: expected a list of 3"),
+    (["info", "--scene", "{nonutf8_toml}"], "not a UTF-8"),
+    (["info", "--scene", "{adir_toml}"], "is a directory"),
+    (["info", "--scene", "{afile}/x.toml"], "{afile}/x.toml: cannot read"),
+    (["info", "--scene", "{missing}.toml"], "no such file"),
+    # motion files
+    (["info", "--scene", PREVIEW, "--motion", "{m_syntax_toml}"], "{m_syntax_toml}: TOML syntax"),
+    (["info", "--scene", PREVIEW, "--motion", "{m_bone_toml}"], "key[0].elbow_l: unknown bone"),
+    (["info", "--scene", PREVIEW, "--motion", "{m_nokey_toml}"], "no keyframes"),
+    (["info", "--scene", PREVIEW, "--motion", "{m_order_toml}"], "key[1].t: must be greater"),
+    (["info", "--scene", PREVIEW, "--motion", "{m_t_toml}"], "key[0].t: must be in [0"),
+    (["info", "--scene", PREVIEW, "--motion", "{missing}.toml"], "no such motion file"),
+    (["info", "--scene", PREVIEW, "--motion", "{afile}/x.toml"], "cannot read"),
+    # charts
+    (["yarn", "--scene", PREVIEW, "--pattern", "{c_binary_txt}", "--out", "{tmp}/y.npz"],
+     "{c_binary_txt}:1:3: not a text file"),
+    (["yarn", "--scene", PREVIEW, "--pattern", "{c_letter_txt}", "--out", "{tmp}/y.npz"],
+     "{c_letter_txt}:1:3: unknown stitch 'z'"),
+    (["yarn", "--scene", PREVIEW, "--pattern", "argyle", "--out", "{tmp}/y.npz"],
+     "argyle:1:1: no such chart file or pattern name"),
+    (["yarn", "--scene", PREVIEW, "--pattern", "{missing}.txt", "--out", "{tmp}/y.npz"],
+     "no such chart file"),
+    # output paths: a missing folder, a folder that is a file, a wrong kind
+    (["yarn", "--scene", PREVIEW, "--out", "{missing}/y.npz"], "does not exist"),
+    (["yarn", "--scene", PREVIEW, "--out", "{afile}/y.npz"], "is not a folder"),
+    (["yarn", "--scene", PREVIEW, "--out", "{tmp}/y.obj"], "the yarn export is an .npz"),
+    (["mesh", "--scene", PREVIEW, "--out", "{tmp}/m.stl"], "unknown mesh format"),
+    (["mesh", "--scene", PREVIEW, "--out", "{afile}/m.obj"], "is not a folder"),
+    (["export", "--scene", PREVIEW, "--out", "{afile}/v.mp4"], "is not a folder"),
+    (["bench", "--scene", PREVIEW, "--out", "{afile}"], "exists and is not a folder"),
+    (["stability", "--out", "{afile}"], "exists and is not a folder"),
+    (["stability", "--out", "{missing}/deeper"], "does not exist"),
+    # command-line values
+    (["export", "--scene", PREVIEW, "--size", "640"], "--size"),
+    (["export", "--scene", PREVIEW, "--size", "641x480"], "must be even"),
+    (["export", "--scene", PREVIEW, "--size", "99999x480"], "out of range"),
+    (["export", "--scene", PREVIEW, "--frames", "0"], "--frames"),
+    (["export", "--scene", PREVIEW, "--frames", "1.5"], "expected a whole number"),
+    (["export", "--scene", PREVIEW, "--fps", "0"], "--fps"),
+    (["export", "--scene", PREVIEW, "--yarn-budget", "lots"], "--yarn-budget"),
+    (["yarn", "--scene", PREVIEW, "--frame", "-1", "--out", "{tmp}/y.npz"], "--frame"),
+    (["info", "--scene", PREVIEW, "--substeps", "0"], "--substeps"),
+    (["info", "--scene", PREVIEW, "--ratios", "0.2,0.2,0.2"], "must sum to 1"),
+    (["info", "--scene", PREVIEW, "--ratios", "1,0,0,0"], "expected three numbers"),
+    (["info", "--scene", PREVIEW, "--arch", "metal"], "--arch"),
+    (["info", "--scene", PREVIEW, "--view", "xray"], "unrecognized arguments"),
+    (["stability", "--soak", "--soak-frames", "0", "--out", "{tmp}/st"], "--soak-frames"),
+    (["stability", "--soak", "--soak-scene", "{range_toml}", "--out", "{tmp}/st"],
+     "simulation.safety"),
+    (["stability", "--no-map", "--out", "{tmp}/st"], "--no-map"),
+    (["frobnicate"], "invalid choice"),
+]
+
+
+@pytest.mark.parametrize("argv, needle", BAD_INPUT, ids=[" ".join(a)[:60] for a, _ in BAD_INPUT])
+def test_bad_input_of_every_class_exits_2_with_one_line(tmp_path, capsys, argv, needle):
+    from knit.cli import main
+    subs = _bad_input_files(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    argv = [a.format(**subs) for a in argv]
+    code = main(argv)
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith("knitsim: error: "), err
+    assert needle.format(**subs) in lines[0], lines[0]
+    assert "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before        # nothing written
+
+
+def test_cuda_without_a_device_is_a_usage_error(tmp_path, capsys):
+    from knit.cli import _has_cuda, main
+    if _has_cuda():
+        pytest.skip("this machine has an NVIDIA device: --arch cuda is valid here")
+    assert main(["info", "--scene", PREVIEW, "--arch", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--arch: cuda is not available" in err
+
+
+def test_unwritable_output_folder_exits_2(tmp_path, capsys):
+    """Tests run as root, for whom chmod does not stop a write: as root, use a
+    folder the kernel itself refuses (procfs's /proc/1); as anyone else, chmod."""
+    from knit.cli import main
+    if os.geteuid() == 0:
+        folder = Path("/proc/1")
+        if os.access(folder, os.W_OK):
+            pytest.skip("root, and /proc/1 is writable here: no unwritable folder to try")
+    else:
+        folder = tmp_path / "ro"
+        folder.mkdir()
+        folder.chmod(0o500)
+    assert main(["yarn", "--scene", PREVIEW, "--out", str(folder / "y.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"no permission to write in {folder}" in err
+    assert not (folder / "y.npz").exists()
+
+
+def test_unreadable_scene_exits_2(tmp_path, capsys):
+    from knit.cli import main
+    if os.geteuid() == 0:
+        pytest.skip("root reads a file whatever its mode (the path-through-a-file case "
+                    "above covers a file that cannot be read)")
+    p = tmp_path / "secret.toml"
+    p.write_text("name = \"x\"\n")
+    p.chmod(0)
+    assert main(["info", "--scene", str(p)]) == 2
+    assert "permission denied" in capsys.readouterr().err
