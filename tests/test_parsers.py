@@ -2,8 +2,6 @@
 (issue 8 part 6): any input either parses or raises the parser's own error
 with a one-line message, never another exception; what parses round-trips."""
 import dataclasses
-import datetime
-import json
 import math
 import re
 import tomllib
@@ -165,10 +163,6 @@ def test_any_scene_text_loads_or_raises_a_one_line_scene_error(tmp_path_factory,
         load_scene(p)
     except SceneError as e:
         _check_scene_error(e, str(p))
-
-
-def _perturbed(draw_float, default, key):
-    return draw_float
 
 
 @FAST
