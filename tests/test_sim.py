@@ -46,3 +46,39 @@ def test_nothing_deeper_than_1mm_inside_the_body_over_a_whole_clip(sim, clip):
         worst = max(worst, sim.penetration())
         assert np.isfinite(sim.model.positions()).all()
     assert worst <= 1e-3, f"{clip}: {worst * 1e3:.2f} mm inside the body"
+
+
+@pytest.fixture(scope="module")
+def full_sim(ti_cpu):
+    from knit.sim import KnitSim
+    return KnitSim(load_scene(PREVIEW), "walk", ratios=(1.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("clip", ["walk", "arm_raise"])
+def test_swept_collision_holds_at_three_times_the_clips_speed(full_sim, clip):
+    """Issue 8: at 3x speed at most 0.1 % of the vertices more than 1 mm inside
+    the body, and no limb tunnels through the fabric (a limb that passes
+    between a vertex's two particles stretches its volumetric spring several
+    times over: with planes recomputed at the frame's end that happened to 7.9x
+    in the 3x walk)."""
+    from dataclasses import replace
+    from knit.particles import SpringType
+    sim = full_sim
+    c = load_clip(clip)
+    sim.set_clip(replace(c, duration=c.duration / 3, times=c.times / 3))
+    sim.reset()
+    h = sim.model.host
+    vol = h.spring_kind == SpringType.VOLUMETRIC
+    ij, rest = h.spring_ij[vol], h.spring_rest[vol]
+    frames = sim.scene.simulation.settle_frames + 2 * int(math.ceil(sim.clip.duration * 30))
+    worst_share, worst_strain = 0.0, 0.0
+    for _ in range(frames):
+        sim.step()
+        x = sim.model.positions()
+        d, _ = sim.avatar.sdf(x, sim.pose, sim.root)
+        worst_share = max(worst_share, float(np.mean(d < -1e-3)))
+        worst_strain = max(worst_strain, float(np.max(
+            np.linalg.norm(x[ij[:, 0]] - x[ij[:, 1]], axis=1) / rest)))
+    assert worst_share <= 0.001
+    assert worst_strain < 2.0
+    assert sim.guard.recoveries == 0

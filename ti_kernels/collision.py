@@ -54,12 +54,19 @@ def select_contacts(x: ti.template(), v: ti.template(), n: ti.i32, a0: ti.templa
                     plane0: ti.template(), plane1: ti.template(), plane_v: ti.template()):
     """Contact generation, once per frame (as PBD generates its collision
     constraints once per step, Mueller et al. 2007): for the particle's
-    N_PLANES nearest primitives, the tangent plane (n, c), n.p = c at the
-    frame start (a0, b0) and at the frame end (a1, b1), and the body's
-    velocity there: the motion of the body's material point under its bone's
-    rigid move over the frame (move_r, move_t), so a limb spinning or sliding
-    along its own axis still drags the garment by friction. Each primitive is convex, so the half-space n.p >= c holds
-    the primitive: keeping a particle outside it keeps it outside the body.
+    N_PLANES nearest primitives (nearest at the frame's start or end), the
+    tangent plane (n, c), n.p = c, at the primitive's point nearest the
+    particle at the frame start (a0, b0), and the same plane carried by the
+    bone's rigid move over the frame (move_r, move_t) to the frame's end, and
+    the body's velocity there (the motion of that material point, so a limb
+    spinning or sliding along its own axis still drags the garment by
+    friction). Each primitive is convex, so the half-space n.p >= c holds the
+    primitive at both ends: keeping a particle outside it keeps it outside
+    the body. Carrying the plane, not recomputing it at the frame's end, is
+    the swept (continuous) part: a limb that moves past a particle within
+    one frame pushes it along on the side it started, where a plane taken at
+    the end, tangent to the moved limb at the point nearest the particle's
+    old position, faces the other way and lets the limb tunnel through.
     A primitive the particle cannot reach this frame (further than margin +
     its endpoints' displacement + three times the particle's speed times the
     frame + 5 mm) gets no plane (n = 0, c = -1e9)."""
@@ -68,7 +75,8 @@ def select_contacts(x: ti.template(), v: ti.template(), n: ti.i32, a0: ti.templa
         best_d = ti.Vector([1e9] * N_PLANES)
         best_k = ti.Vector([-1] * N_PLANES)
         for k in range(n_caps):
-            cd = round_cone_sdf(p, a1[k], b1[k], ra[k], rb[k])
+            cd = ti.min(round_cone_sdf(p, a0[k], b0[k], ra[k], rb[k]),
+                        round_cone_sdf(p, a1[k], b1[k], ra[k], rb[k]))
             ck = k
             for c in ti.static(range(N_PLANES)):
                 if cd < best_d[c]:
@@ -85,14 +93,15 @@ def select_contacts(x: ti.template(), v: ti.template(), n: ti.i32, a0: ti.templa
                 move = ti.max((a1[k] - a0[k]).norm(), (b1[k] - b0[k]).norm())
                 if best_d[c] <= reach + move:
                     e0 = round_cone_eval(p, a0[k], b0[k], ra[k], rb[k])
-                    e1 = round_cone_eval(p, a1[k], b1[k], ra[k], rb[k])
                     n0 = ti.Vector([e0[1], e0[2], e0[3]])
-                    n1 = ti.Vector([e1[1], e1[2], e1[3]])
                     p0 = ti.Vector([n0[0], n0[1], n0[2], n0.dot(p) - e0[0]])
-                    p1 = ti.Vector([n1[0], n1[1], n1[2], n1.dot(p) - e1[0]])
-                    # the body's material point at the contact, carried by its bone
+                    # the contact point and the tangent plane there, carried by the
+                    # bone's rigid move to the frame's end (swept: see the docstring)
                     q0 = p - e0[0] * n0
-                    vel = (move_r[k] @ q0 + move_t[k] - q0) / frame_dt
+                    q1 = move_r[k] @ q0 + move_t[k]
+                    n1 = move_r[k] @ n0
+                    p1 = ti.Vector([n1[0], n1[1], n1[2], n1.dot(q1)])
+                    vel = (q1 - q0) / frame_dt
             plane0[i, c] = p0
             plane1[i, c] = p1
             plane_v[i, c] = vel
