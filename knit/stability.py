@@ -344,20 +344,43 @@ def plot(data: dict, path: Path) -> None:
 
 # -- command line -----------------------------------------------------------------------
 
+PREVIEW_SCENE = "assets/scenes/preview.toml"
+
+
 def add_parser(subparsers):
-    """Register `stability [--quick] --out DIR` on an argparse subparsers object."""
-    s = subparsers.add_parser("stability", help="map the integrators' largest stable time step")
+    """Register `stability [--quick] [--soak [--soak-frames N]] [--no-map] --out DIR`."""
+    from knit.cli import _non_negative_int, _positive_int
+    s = subparsers.add_parser("stability", help="map the integrators' largest stable time step; "
+                                                "--soak: a long random-posing run")
     s.add_argument("--quick", action="store_true", help="fewer points (under a minute)")
     s.add_argument("--out", default="out/stability", help="folder for stability.json and .png")
+    s.add_argument("--soak", action="store_true",
+                   help="also soak: N frames of seeded random mouse-like posing on a small "
+                        "garment (stability.json 'soak', stability_soak.png)")
+    s.add_argument("--soak-frames", type=_positive_int, default=10_000,
+                   help="frames of the soak (default 10000; the first 3100 are rendered)")
+    s.add_argument("--soak-scene", default=PREVIEW_SCENE,
+                   help=f"scene of the soak (default {PREVIEW_SCENE})")
+    s.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the soak's posing")
+    s.add_argument("--no-map", action="store_true",
+                   help="skip the map (with --soak: keep the map already in stability.json)")
     return s
 
 
 def cmd(args) -> int:
-    from knit.cli import init_taichi
+    from knit.cli import UsageError, init_taichi
     from knit.export import OutputError
+    if args.no_map and not args.soak:
+        raise UsageError("--no-map: nothing to do without --soak")
+    scene = None
+    if args.soak:
+        from knit.config import load_scene
+        scene = load_scene(args.soak_scene)            # SceneError before anything runs
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out}: exists and is not a folder")
+    if not out.parent.is_dir() and out.parent != Path("out"):
+        raise OutputError(f"{out}: folder {out.parent} does not exist")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -365,11 +388,54 @@ def cmd(args) -> int:
     if not os.access(out, os.W_OK):
         raise OutputError(f"{out}: folder is not writable")
     init_taichi("cpu")
-    data = run_stability(args.quick, out, progress=os.environ.get("KNITSIM_PROGRESS") != "0")
-    for name, r in data["integrators"].items():
-        ratio = [m / t for m, t in zip(r["dt_max_measured"], r["dt_max_theory"]) if t > 0]
-        tail = (f"measured/theory {min(ratio):.3f}-{max(ratio):.3f}" if ratio
-                else "unstable for any dt (finite-horizon limit only)")
-        print(f"{name}: {tail}")
-    print(f"-> {out / 'stability.json'}, {out / 'stability.png'}")
+    progress = os.environ.get("KNITSIM_PROGRESS") != "0"
+    if not args.no_map:
+        data = run_stability(args.quick, out, progress=progress)
+        for name, r in data["integrators"].items():
+            ratio = [m / t for m, t in zip(r["dt_max_measured"], r["dt_max_theory"]) if t > 0]
+            tail = (f"measured/theory {min(ratio):.3f}-{max(ratio):.3f}" if ratio
+                    else "unstable for any dt (finite-horizon limit only)")
+            print(f"{name}: {tail}")
+        print(f"-> {out / 'stability.json'}, {out / 'stability.png'}")
+    if args.soak:
+        soak = run_soak_stage(scene, out, frames=args.soak_frames, seed=args.seed,
+                              progress=progress)
+        print(soak_summary(soak))
+        print(f"-> {out / 'stability.json'} (soak), {out / 'stability_soak.png'}")
     return 0
+
+
+def run_soak_stage(scene, out_dir: Path, *, frames: int, seed: int = 0, progress: bool = True,
+                   **kwargs) -> dict:
+    """Run the soak (knit.soak) and write it into out_dir/stability.json under
+    "soak" (the rest of the file kept) and out_dir/stability_soak.png."""
+    from knit.soak import plot_soak, run_soak
+    soak = run_soak(scene, frames=frames, seed=seed, progress=progress, **kwargs)
+    path = Path(out_dir) / "stability.json"
+    try:
+        data = json.loads(path.read_text())
+        data = data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        data = {}
+    data["soak"] = soak
+    atomic_write(path, lambda p: p.write_text(json.dumps(data, indent=2)))
+    atomic_write(Path(out_dir) / "stability_soak.png", lambda p: plot_soak(soak, p))
+    return soak
+
+
+def soak_summary(soak: dict) -> str:
+    """Two lines for the terminal: the figures against their bounds, and the verdict."""
+    r, m, b = soak["results"], soak["memory"], soak["bounds"]
+    fmt = lambda v, f: "n/a" if v is None else format(v, f)
+    failed = [k for k, ok in soak["checks"].items() if not ok]
+    return (f"soak: {soak['frames']} frames, {r['gestures']} drags, {r['failed_frames']} failed "
+            f"frames (first {r['first_failure_frame']}); max speed "
+            f"{fmt(r['max_speed_m_s'], '.2f')} m/s (bound {b['max_speed_m_s']:g}, body "
+            f"{fmt(r['max_body_speed_m_s'], '.2f')}), max stretch {fmt(r['max_stretch'], '.3f')} "
+            f"(bound {b['max_stretch']:g}), energy growth {fmt(r['energy_growth'], '.2f')} (bound "
+            f"{b['energy_growth']:g}), guard recoveries {r['guard_recoveries']}\n"
+            f"soak memory: RSS +{fmt(m['rss_growth_mb'], '.1f')} MB over {m['rendered_frames']} "
+            f"rendered frames, bare GGUI +{fmt(m['ggui_baseline_growth_mb'], '.1f')} MB, excess "
+            f"{fmt(m['excess_over_ggui_mb'], '.1f')} MB (limit {b['memory_excess_mb']:g}); "
+            + ("passed" if not failed else f"FAILED: {', '.join(failed)}"
+               + (f" (first: {r['failures'][0]['problem']})" if r["failures"] else "")))

@@ -100,3 +100,71 @@ def test_quick_map_writes_files_and_agrees_with_theory(ti_cpu, tmp_path):
     img = matplotlib.image.imread(tmp_path / "stability.png")
     assert img.shape[0] > 200 and img.shape[1] > 600
     assert img[..., :3].std() > 0.05                 # not blank
+
+
+# -- the soak (issue 8 part 5): its machinery on ~50 frames; the 10,000-frame run is
+# `python main.py stability --soak`, not a unit test.
+
+def test_mouse_poser_is_seeded_smooth_within_limits_and_eases_back():
+    from knit.avatar import JOINT_LIMITS, clamp_pose
+    from knit.soak import MousePoser
+    dt, rest = 1 / 30, np.zeros((15, 3))
+    a, b = MousePoser(7), MousePoser(7)
+    offsets = []
+    for _ in range(900):
+        pose, before, n = clamp_pose(rest + a.offset), a.offset.copy(), a.gestures
+        offsets.append(a.update(dt, pose).copy())
+        b.update(dt, clamp_pose(rest + b.offset))
+        if a.gestures > n:                                # a press: every waypoint a pose
+            j = list(a.joints)                            # within the joint limits
+            for _, _, _, x1 in a.legs:
+                want = x1 - before[j] + pose[j]
+                assert np.all(want >= JOINT_LIMITS[j, :, 0]) and np.all(want <= JOINT_LIMITS[j, :, 1])
+    offsets = np.array(offsets)
+    np.testing.assert_array_equal(offsets[-1], b.offset)           # same seed, same drags
+    assert a.gestures >= 5
+    step = np.abs(np.diff(offsets, axis=0)).max()
+    assert step < 12.0 * dt * (JOINT_LIMITS[..., 1] - JOINT_LIMITS[..., 0]).max()  # no jumps
+    assert np.abs(offsets).max() > 0.3                              # it does pose
+    a.legs, a.idle_until = [], math.inf                             # let go for good
+    for _ in range(150):                                            # 5 s at EASE = 4/s
+        a.update(dt, rest)
+    assert np.abs(a.offset).max() < 1e-3
+
+
+def test_soak_stage_writes_its_record_and_chart(ti_cpu, tmp_path, monkeypatch):
+    import matplotlib.image
+    from knit.config import scene_from_dict
+    from knit.soak import MAX_SPEED, MAX_STRETCH, SERIES_POINTS
+    monkeypatch.setenv("KNITSIM_CACHE", str(tmp_path / "cache"))
+    scene = scene_from_dict({"gauge": {"wale_spacing": 0.03, "course_spacing": 0.0228,
+                                       "thickness": 0.008, "yarn_diameter": 0.004},
+                             "layers": {"calibration_frames": 10}}, "coarse")
+    (tmp_path / "stability.json").write_text(json.dumps({"integrators": {"kept": True}}))
+    soak = st.run_soak_stage(scene, tmp_path, frames=50, seed=3, progress=False,
+                             render_frames=30, warmup=10)
+    on_disk = json.loads((tmp_path / "stability.json").read_text())
+    assert on_disk["integrators"] == {"kept": True}                 # the map is kept
+    assert on_disk["soak"]["results"] == soak["results"]
+    assert set(soak) >= {"scene", "seed", "frames", "bounds", "results", "memory", "checks",
+                         "passed", "series"}
+    r, m, c = soak["results"], soak["memory"], soak["checks"]
+    assert soak["frames"] == r["frames"] == 50 and soak["seed"] == 3
+    assert r["nonfinite_frames"] == 0                                # the guard lets none through
+    assert c["max_speed"] == (r["max_speed_m_s"] <= MAX_SPEED)
+    assert c["max_stretch"] == (r["max_stretch"] <= MAX_STRETCH)
+    assert c["no_failed_frames"] == (r["failed_frames"] == 0)
+    assert soak["passed"] == all(c.values())
+    assert m["rendered_frames"] == 30 and m["mesh_calls_per_frame"] == 1
+    assert m["ggui_baseline_growth_mb"] is not None, m.get("ggui_baseline_error")
+    assert m["excess_over_ggui_mb"] == pytest.approx(m["rss_growth_mb"] - m["ggui_baseline_growth_mb"])
+    assert c["memory"] == (m["excess_over_ggui_mb"] <= m["limit_excess_mb"])
+    s = soak["series"]
+    assert 0 < len(s["frame"]) <= SERIES_POINTS
+    assert len(s["energy_j"]) == len(s["max_speed_m_s"]) == len(s["rss_mb"]) == len(s["frame"])
+    assert r["max_speed_m_s"] == pytest.approx(max(v for v in s["max_speed_m_s"] if v is not None))
+    json.dumps(soak, allow_nan=False)                                # valid JSON: no NaN
+    img = matplotlib.image.imread(tmp_path / "stability_soak.png")
+    assert img.shape[0] > 300 and img[..., :3].std() > 0.05
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == [
+        "cache", "stability.json", "stability_soak.png"]
