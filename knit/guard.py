@@ -3,7 +3,8 @@
 After a frame's physics, one pass (ti_kernels.guard.frame_health) looks for
   - a NaN or inf position or velocity;
   - extreme strain: a spring longer than MAX_STRAIN times its rest length
-    (knitwear stretches to perhaps 2x; more is a blow-up, not fabric);
+    (knitwear stretches to perhaps 2x, and a fast limb can pin a patch at
+    4-5x for a frame, measured at 3x the arm raise's speed; 10x is a blow-up);
   - energy growth: kinetic energy above ENERGY_GROWTH times the last good
     frame's, and above what the whole garment would have at ENERGY_FLOOR_SPEED
     (the body cannot pump energy that fast); or a particle faster than
@@ -26,7 +27,7 @@ import taichi as ti
 from ti_kernels.guard import copy_state, frame_health
 
 MAX_HALVINGS = 4
-MAX_STRAIN = 4.0            # l / rest
+MAX_STRAIN = 10.0           # l / rest
 MAX_SPEED = 50.0            # m/s
 ENERGY_GROWTH = 10.0        # x the last good frame's kinetic energy
 ENERGY_FLOOR_SPEED = 1.0    # m/s: energy growth below this garment-wide speed is fine

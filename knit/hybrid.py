@@ -32,11 +32,15 @@ from knit import layers as L
 from ti_kernels.layers import sample_dynamic_data
 from ti_kernels.self_collision import SelfCollision, extra_stiffness
 from ti_kernels.near_rigid import (capture_reference_lengths, edge_residual,
-                                   finish_floating, predict_guides, solve_near_rigid)
+                                   finish_floating, predict_guides, solve_near_rigid,
+                                   vertex_residual)
 
 GUIDE_BLEND = 0.02     # m, distance scale of the guide's blend between bones
 DRIFT_CARRY = 0.9      # share of the last frame's non-rigid displacement the guide predicts
 SC_MAX_PAIRS = 8       # self-collision partners per particle
+PROMOTE_RESIDUAL = 0.2  # a floating vertex whose springs deviate more than this from
+                        # their reference lengths (relative) is promoted to physics...
+PROMOTE_FRAMES = 30     # ...for this many frames, then demoted back (issue 8, part 2)
 
 
 def self_collision_thickness(gauge) -> float:
@@ -65,6 +69,7 @@ class HybridLayers:
         self.ratios = tuple(float(r) for r in ratios)
         g, m = sim.garment, sim.model
         self.V = g.vertex_count
+        V = max(self.V, 1)
         n, e = m.capacity_particles, m.capacity_entries
         self.order = ti.field(ti.i32, shape=n)
         self.floating = ti.field(ti.i32, shape=n)
@@ -83,6 +88,10 @@ class HybridLayers:
         self.vadj_offset.from_numpy(self.offset)
         self.vadj_nbr.from_numpy(np.pad(self.nbr, (0, max(len(self.nbr), 1) - len(self.nbr))))
         self.version = 0
+        self.promote = True                              # issue 8 part 2 (tests turn it off)
+        self.promoted_until = np.zeros(self.V, np.int64)  # frame a promotion ends; 0: none
+        self.promotions = 0                              # vertices promoted so far
+        self.vres = ti.field(ti.f32, shape=V)            # (V,) near-rigid residual per vertex
         self.n_phys = sim.particle_count
         self.n_float = 0
         self.calibration_path = None
@@ -98,6 +107,7 @@ class HybridLayers:
         self.sc_radius = 2.5 * self.sc_thickness         # pairs are kept for a frame
         self.sc_exclude = 3.0 * max(gauge.wale_spacing, gauge.course_spacing)
         self._set_order(np.full(self.V, single_layer(self.ratios), np.int8))
+        self.base_labels = self.labels.copy()     # the division's labels, before promotions
         self.active = self.uses_layers()
 
     def uses_layers(self) -> bool:
@@ -137,14 +147,17 @@ class HybridLayers:
         self.version += 1
         assert len(lab_p) == 2 * V
 
-    def set_labels(self, labels: np.ndarray):
-        """Install a division: order, reference lengths of the current shape,
-        and accelerations for particles that become physical."""
+    def set_labels(self, labels: np.ndarray, *, recapture: bool = True):
+        """Install labels: order, reference lengths of the current shape (unless
+        only floating vertices were promoted: the rest keep theirs), and
+        accelerations for particles that become physical."""
         m = self.sim.model
         labels = np.asarray(labels, np.int8)
         changed = np.concatenate([labels != self.labels] * 2)
         self._set_order(labels)
-        capture_reference_lengths(m.x, m.particle_count, m.adj_offset, m.adj_other, self.ref_len)
+        if recapture:
+            capture_reference_lengths(m.x, m.particle_count, m.adj_offset, m.adj_other,
+                                      self.ref_len)
         if changed.any():                   # newly floating particles have no drift yet
             drift = self.x_drift.to_numpy()
             drift[:len(changed)][changed] = 0.0
@@ -170,10 +183,49 @@ class HybridLayers:
 
     def divide(self, *, hysteresis: bool = True):
         labels = L.divide(self.sigma(), self.ratios, self.offset, self.nbr,
-                          previous=self.labels if hysteresis and self.version > 1 else None,
+                          previous=self.base_labels if hysteresis and self.version > 1 else None,
                           hysteresis=self.cfg.hysteresis if hysteresis else 0.0,
                           min_island=self.cfg.min_island)
-        self.set_labels(labels)
+        self.base_labels = labels
+        self.set_labels(self._effective(labels))
+
+    def _effective(self, base: np.ndarray) -> np.ndarray:
+        """The division's labels with the current promotions (to LOOSE: physics)."""
+        out = base.copy()
+        out[(self.promoted_until > 0) & (base == L.FLOATING)] = L.LOOSE
+        return out
+
+    def promote_failing(self):
+        """Issue 8 part 2: floating vertices whose near-rigid residual passes
+        PROMOTE_RESIDUAL (fast motion, strain the guide does not predict) are
+        promoted to physics with their floating one-ring for PROMOTE_FRAMES
+        frames, then demoted back to the division's layer."""
+        if not (self.promote and self.n_float):
+            expired = (self.promoted_until > 0) & (self.promoted_until <= self.sim.frame)
+        else:
+            m = self.sim.model
+            vertex_residual(self.order, self.n_phys, self.n_float, self.V, m.x, m.adj_offset,
+                            m.adj_other, m.adj_k, self.ref_len, self.vres)
+            hot = self.vres.to_numpy()[:self.V] > PROMOTE_RESIDUAL
+            expired = (self.promoted_until > 0) & (self.promoted_until <= self.sim.frame)
+            if hot.any():
+                grow = np.zeros(self.V, bool)           # the one-ring, so no specks
+                src = np.repeat(np.arange(self.V), np.diff(self.offset))
+                grow[self.nbr[hot[src]]] = True
+                new = (hot | grow) & (self.labels == L.FLOATING)
+                self.promoted_until[new] = self.sim.frame + PROMOTE_FRAMES
+                self.promotions += int(new.sum())
+                expired &= ~new
+                if not expired.any():
+                    self.set_labels(self._effective(self.base_labels), recapture=False)
+                    return
+        if expired.any():
+            self.promoted_until[expired] = 0
+            self.set_labels(self._effective(self.base_labels))     # demoted: new references
+
+    @property
+    def promoted_count(self) -> int:
+        return int(np.sum(self.promoted_until > 0))
 
     def counts(self) -> dict:
         return L.counts(self.labels)
@@ -233,8 +285,9 @@ class HybridLayers:
                             sim.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
 
     def after_frame(self):
-        """Online dynamic data and the periodic re-division."""
+        """Online dynamic data, promotions, and the periodic re-division."""
         self.sample(1.0 / max(self.cfg.window, 1))
+        self.promote_failing()
         if self.sim.frame % self.cfg.redivide_every == 0:
             self.divide()
 

@@ -192,7 +192,8 @@ class KnitSim:
         self.pose, self.root = self.pose_at(0)
         self.proxy.begin_frame(*self.proxy_state())
         if self.layers is not None and self.layers.active:
-            self.layers.set_labels(self.layers.labels)     # reference shape: the rest state
+            self.layers.promoted_until[:] = 0
+            self.layers.set_labels(self.layers.base_labels)   # reference shape: the rest state
 
     def proxy_state(self):
         """(a, b, ra, rb, bone matrix per primitive) of the proxy in the current pose."""
@@ -337,7 +338,9 @@ class KnitSim:
                 h.calibrate()
             h.divide(hysteresis=False)
         else:
-            h.set_labels(np.full(h.V, single_layer(h.ratios), np.int8))
+            h.base_labels = np.full(h.V, single_layer(h.ratios), np.int8)
+            h.promoted_until[:] = 0
+            h.set_labels(h.base_labels)
         h.active = h.uses_layers()
 
     # ---- read-outs

@@ -79,7 +79,7 @@ def test_a_nan_is_caught_before_anyone_reads_it(sim):
 def test_health_checks_name_the_problem():
     from knit.guard import Health
     assert Health(True, 0, 1, 0).problem(1.0, 1.0).startswith("NaN")
-    assert "stretched" in Health(False, 0.1, 5.0, 0.0).problem(1.0, 1.0)
+    assert "stretched" in Health(False, 0.1, 12.0, 0.0).problem(1.0, 1.0)
     assert "m/s" in Health(False, 80.0, 1.0, 0.0).problem(1.0, 1.0)
     assert "energy" in Health(False, 1.0, 1.0, 20.0).problem(1.0, 1.0)
     assert Health(False, 1.0, 1.5, 5.0).problem(1.0, 1.0) == ""

@@ -298,3 +298,33 @@ def test_self_collision_keeps_the_loose_layers_folds_apart(ti_cpu):
     loose = np.concatenate([on.layers.labels == L.LOOSE] * 2)
     assert len(pairs) > 0 and loose[pairs].all()
     assert np.isfinite(on.model.positions()).all()
+
+
+def test_fast_motion_promotes_failing_floating_vertices_and_demotes_them_after(ti_cpu):
+    """Issue 8 part 2: the arms fly up in 0.3 s and hold. Floating vertices the
+    guide cannot follow are promoted to physics, which keeps the floating
+    layer's edges nearer their reference lengths than without promotion; once
+    the pose holds, they are demoted back to the division's layer."""
+    from knit.hybrid import PROMOTE_FRAMES
+    from knit.motion import clip_from_dict
+    up = {"upperarm_l": [0, 0, 45], "upperarm_r": [0, 0, -45]}
+    clip = clip_from_dict({"duration": 6.0, "key": [{"t": 0.0}, dict(t=0.3, **up),
+                                                   dict(t=5.7, **up)]}, name="fling")
+    runs = {}
+    for promote in (False, True):
+        sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip=clip)
+        sim.layers.promote = promote
+        worst, peak = 0.0, 0
+        for f in range(40):
+            sim.step()
+            if f >= 20:
+                worst = max(worst, float(np.percentile(sim.layers.edge_deviation(), 99)))
+                peak = max(peak, sim.layers.promoted_count)
+        runs[promote] = (worst, peak, sim)
+    assert runs[False][1] == 0 and runs[True][1] > 0
+    assert runs[True][0] < runs[False][0]
+    sim = runs[True][2]
+    for _ in range(PROMOTE_FRAMES + 40):          # the pose holds; a re-division comes
+        sim.step()
+    assert sim.layers.promoted_count == 0
+    np.testing.assert_array_equal(sim.layers.labels, sim.layers.base_labels)

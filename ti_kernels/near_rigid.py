@@ -169,3 +169,23 @@ def edge_residual(order: ti.template(), n_phys: ti.i32, n_float: ti.i32, x: ti.t
                 l = (x[i] - x[adj_other[e]]).norm()
                 ti.atomic_max(worst, ti.abs(l - ref_len[e]) / ref_len[e])
     return worst
+
+
+@ti.kernel
+def vertex_residual(order: ti.template(), n_phys: ti.i32, n_float: ti.i32, V: ti.i32,
+                    x: ti.template(), adj_offset: ti.template(), adj_other: ti.template(),
+                    adj_k: ti.template(), ref_len: ti.template(),
+                    # outputs
+                    out: ti.template()):
+    """out[v] = the largest |l - r| / r over the springs of vertex v's floating
+    particles (inner i and outer V + i), 0 for a vertex not floating."""
+    for v in range(V):
+        out[v] = 0.0
+    for k in range(n_phys, n_phys + n_float):
+        i = order[k]
+        worst = 0.0
+        for e in range(adj_offset[i], adj_offset[i + 1]):
+            if adj_k[e] > 0.0 and ref_len[e] > 0.0:
+                l = (x[i] - x[adj_other[e]]).norm()
+                worst = ti.max(worst, ti.abs(l - ref_len[e]) / ref_len[e])
+        ti.atomic_max(out[i % V], worst)
