@@ -2,7 +2,7 @@
 
 One frame of the window, top-down (`LiveDemo.frame`):
 
-    events  -> keys (pause, reset, clip, view, presets, help, quit)
+    events  -> keys (pause, reset, clip, view, lesson, presets, help, quit)
     mouse   -> right button: orbit (`OrbitCamera`); left button on the body: a ray
                from the cursor (`cursor_ray`) against the collision proxy
                (`pick_primitive`, ray vs round cones) picks a bone, and
@@ -386,11 +386,84 @@ def layer_counts(sim):
 
 PRESETS = {"1": (0.35, 0.30, 0.35), "2": (0.2, 0.6, 0.2), "3": (0.1, 0.8, 0.1)}
 VIEWS = ("both", "yarn", "surface", "layers", "particles", "springs", "mesh", "proxy")
+LESSON_VIEWS = ("body", "bonding")      # views only the lesson uses (`v` does not cycle them)
 HELP = ("left drag on the body: pose (torso bends/twists the spine)",
         "right drag: orbit    W/S or Up/Down: zoom    A/D or Left/Right: orbit",
         "space: pause    r: reset    m: next clip    v: next view",
+        "n: lesson, the model stage by stage (n again: next stage)",
         "1/2/3: layer presets    h: this help    Esc: quit",
         "(GGUI reports no mouse wheel: zoom with W/S or the panel)")
+
+
+@dataclass(frozen=True)
+class LessonStage:
+    """One step of the lesson: a name, the view that shows it, and a caption
+    ({particles}, {springs}, {loops}, {bonding}, {ratios} filled from the sim)."""
+    name: str
+    view: str
+    caption: str
+
+
+# The model stage by stage, in the order data flows (DESIGN.md, "One frame").
+LESSON = (
+    LessonStage("body", "body",
+                "A procedural mannequin: 15 bones, a skinned mesh over a collision proxy of round "
+                "cones. Its characteristic rings (neck, bust, waist, hip, upper arm, elbow, wrist) "
+                "fix the garment's girths. Drag it with the left mouse button."),
+    LessonStage("garment surface", "surface",
+                "The garment surface, lofted through garment rings: each is the body's "
+                "cross-section (fitted by eq. 2) moved out until its girth is the body's plus "
+                "the ease (paper Fig. 4). One course per ring, one loop per cell at the gauge."),
+    LessonStage("particles", "particles",
+                "The cuboid particle system (paper Fig. 2): two particles per garment vertex, "
+                "inner and outer, one loop thickness t apart: {particles} particles."),
+    LessonStage("springs", "springs",
+                "Springs between them: stretch along courses and wales (drawn here), shear, "
+                "bending and volumetric ones ({springs} in all), integrated by velocity Verlet "
+                "(eq. 5-6) with collision against the body."),
+    LessonStage("bonding points", "bonding",
+                "Each loop is a template of bonding points in its cell of 8 particles (Fig. 3); "
+                "every frame BP = sum w_mnl p[i+m, j+n, k+l] moves them with the particles: "
+                "{bonding} bonding points for {loops} loops."),
+    LessonStage("yarn", "yarn",
+                "The yarn: a cardinal spline through the bonding points, one yarn per course, "
+                "drawn as a tube of the yarn's diameter (nearest loops first, by a triangle "
+                "budget)."),
+    LessonStage("layers", "layers",
+                "The hybrid model: the region factor sigma = a G/Gmax + (1-a) D/Dmax (dynamic gap, "
+                "detail) splits the garment into tight (blue) and loose (red) layers, simulated "
+                "by the particles, and a floating layer (amber), near-rigid. Now {ratios}."),
+    LessonStage("adaptive mesh", "mesh",
+                "The simulation mesh. Adaptive remeshing (Fig. 6, knit/remesh.py) splits edges "
+                "whose action factor F = u^T R u exceeds 1, flips them for shape and merges "
+                "where F stays below 1: fine in folds, coarse where smooth. It is not live in "
+                "the simulation yet; this is the mesh it would adapt."),
+)
+
+
+def next_lesson(index):
+    """The stage after `index` (None: not in the lesson); None after the last."""
+    if index is None:
+        return 0
+    return index + 1 if index + 1 < len(LESSON) else None
+
+
+def lesson_caption(index: int, sim, yarn=None, width: int = 78) -> list[str]:
+    """The on-screen lines of stage `index`: a heading, then the caption
+    filled from the simulation (and its YarnGeometry, if any) and wrapped to
+    `width` characters."""
+    import textwrap
+    stage = LESSON[index]
+    pl = getattr(yarn, "placement", None)
+    layers = getattr(sim, "layers", None)
+    ratios = getattr(layers, "ratios", None)
+    text = stage.caption.format(
+        particles=sim.particle_count, springs=getattr(sim.model, "spring_count", "?"),
+        loops=sim.garment.loop_count, bonding=pl.bp_count if pl is not None else "the",
+        ratios=("tight / floating / loose " + " / ".join(f"{r:.2f}" for r in ratios))
+        if ratios is not None else "full physics")
+    head = f"lesson {index + 1}/{len(LESSON)}: {stage.name}   (n: next stage)"
+    return [head] + textwrap.wrap(text, width)
 
 
 # ===================================================================== the views
@@ -410,7 +483,9 @@ class ViewPainter:
     recolours the garment by `sim.layer_of_vertex`, grey where the sim has
     none); `particles`, `springs`, `mesh` (the simulation mesh as wireframe)
     and `proxy` (the round cones) are the body (or the proxy) plus one
-    particles/lines/wireframe call: at most two calls in every view.
+    particles/lines/wireframe call: at most two calls in every view. The
+    lesson's `body` is the body alone and `bonding` the body plus the yarn's
+    bonding points as particles (computed, tubes skipped).
     A yarn view on a session built without yarn builds the yarn first."""
 
     def __init__(self, session):
@@ -427,7 +502,7 @@ class ViewPainter:
 
     # ---- switching
     def select(self, view: str, camera_pos):
-        if view in ("both", "yarn") and self.r.yarn is None:
+        if view in ("both", "yarn", "bonding") and self.r.yarn is None:
             self.session.attach_yarn()
             self.colors0 = self.r.colors.to_numpy()[: self.n_body + self.n_garment]
         if view == self.current:
@@ -480,6 +555,16 @@ class ViewPainter:
                       two_sided=True)
         if view in ("surface", "layers"):
             s.mesh(r.verts, index_count=nf, **common)
+        elif view == "body":
+            s.mesh(r.verts, index_count=nb, **common)
+        elif view == "bonding":                # the yarn's bonding points, without the tubes
+            from ti_kernels.bonding import compute_bonding_points
+            y = r.yarn
+            compute_bonding_points(sim.model.x, y.bp_tri, y.bp_bary, y.bp_g, y.n_bp,
+                                   y.n_vertices, y.bp)
+            s.mesh(r.verts, index_count=nb, **common)
+            s.particles(y.bp, radius=0.45 * sim.scene.gauge.yarn_diameter, color=(0.1, 0.35, 0.8),
+                        index_count=y.n_bp)
         elif view == "particles":
             s.mesh(r.verts, index_count=nb, **common)
             s.particles(sim.model.x, radius=0.3 * sim.scene.gauge.wale_spacing,
@@ -570,6 +655,8 @@ class LiveDemo:
         self.clips = available_clips()
         self.charts = available_patterns()
         self.paused = self.help = False
+        self.lesson = None                 # index into LESSON while the lesson runs
+        self._view_before_lesson = view
         self.frames = 0
         self.fps = 0.0
         self._lmb = self._rmb = False
@@ -642,7 +729,9 @@ class LiveDemo:
             elif k == "m":
                 self.next_clip()
             elif k == "v":
-                self.view = VIEWS[(VIEWS.index(self.view) + 1) % len(VIEWS)]
+                self.next_view()
+            elif k == "n":
+                self.next_lesson_stage()
             elif k in PRESETS:
                 self.ratios = list(PRESETS[k])
                 self.apply_ratios()
@@ -656,6 +745,20 @@ class LiveDemo:
             self.camera.zoom(0.97 ** zoom)
         if turn:
             self.camera.orbit(0.04 * turn, 0.0)
+
+    def next_view(self):
+        """`v`: the next of VIEWS (leaves the lesson)."""
+        self.lesson = None
+        i = VIEWS.index(self.view) if self.view in VIEWS else -1
+        self.view = VIEWS[(i + 1) % len(VIEWS)]
+
+    def next_lesson_stage(self):
+        """`n`: the lesson's next stage (its view and caption); after the last,
+        back to the view the lesson started from."""
+        if self.lesson is None:
+            self._view_before_lesson = self.view
+        self.lesson = next_lesson(self.lesson)
+        self.view = LESSON[self.lesson].view if self.lesson is not None else self._view_before_lesson
 
     def reset(self):
         self.sim.reset()
@@ -710,7 +813,9 @@ class LiveDemo:
                 self.next_clip()
             w.text(f"view: {self.view}")
             if w.button("next view (v)"):
-                self.view = VIEWS[(VIEWS.index(self.view) + 1) % len(VIEWS)]
+                self.next_view()
+            if w.button("lesson: next stage (n)"):
+                self.next_lesson_stage()
             if self.painter.note:
                 w.text(self.painter.note)
             w.text("layers: tight / floating / loose")
@@ -756,6 +861,14 @@ class LiveDemo:
         if self.help:
             with g.sub_window("help", 0.3, 0.05, 0.65, 0.3) as w:
                 for line in HELP:
+                    w.text(line)
+        if self.lesson is not None:                     # the caption, bottom right, sized to fit
+            W, H = self.win.get_window_shape()
+            lines = lesson_caption(self.lesson, self.sim, self.r.yarn,
+                                   width=max(40, int(0.68 * W / 7.6)))
+            h = min(0.45, (19 * len(lines) + 34) / H)
+            with g.sub_window("lesson", 0.3, 0.99 - h, 0.68, h) as w:
+                for line in lines:
                     w.text(line)
 
     def _slider(self, w, name, i):

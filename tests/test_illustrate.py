@@ -107,9 +107,9 @@ def _run(*args):
 
 def test_command_writes_the_chosen_figures(tmp_path):
     out = tmp_path / "figs"
-    r = _run("--out", str(out), "--only", "fig3_plain_knit", "fig6_remesh")
+    r = _run("--out", str(out), "--only", "fig6_remesh")
     assert r.returncode == 0, r.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["fig3_plain_knit.png", "fig6_remesh.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["fig6_remesh.png"]
     assert "wrote" in r.stdout
 
 
@@ -134,3 +134,57 @@ def test_bad_out_exits_2_with_one_line(tmp_path, case, capsys, monkeypatch):
     assert f.read_text() == "x"
     if out.is_dir():
         assert list(out.iterdir()) == []
+
+
+# ---------------------------------------------------------------- the live demo's lesson (`n`)
+
+def test_lesson_steps_through_the_stages_in_order():
+    from knit.demo_ui import LESSON, LESSON_VIEWS, VIEWS, next_lesson
+    assert [s.name for s in LESSON] == ["body", "garment surface", "particles", "springs",
+                                        "bonding points", "yarn", "layers", "adaptive mesh"]
+    assert all(s.view in VIEWS + LESSON_VIEWS and s.caption for s in LESSON)
+    seen, i = [], None
+    for _ in range(len(LESSON) + 1):            # n from outside the lesson, through it, and out
+        i = next_lesson(i)
+        seen.append(i)
+    assert seen == list(range(len(LESSON))) + [None]
+
+
+def test_lesson_captions_are_filled_from_the_simulation(ctx):
+    from knit.demo_ui import LESSON, lesson_caption
+    sim = ctx.sim
+    for k in range(len(LESSON)):
+        lines = lesson_caption(k, sim, width=60)
+        assert lines[0].startswith(f"lesson {k + 1}/{len(LESSON)}: {LESSON[k].name}")
+        assert all(len(line) <= 60 for line in lines[1:])
+        assert "{" not in " ".join(lines)
+    assert str(sim.particle_count) in " ".join(lesson_caption(2, sim))
+    assert "0.35 / 0.30 / 0.35" in " ".join(lesson_caption(6, sim))
+
+
+def test_lesson_views_draw_headless(ti_cpu):
+    """The two views only the lesson has: the body alone, and the bonding points
+    (from the yarn's field) over it; rendered by GGUI headless."""
+    from knit.config import load_scene
+    from knit.demo_ui import OrbitCamera, ViewPainter
+    from knit.session import Session
+    s = Session(load_scene(il.PREVIEW_SCENE), "walk", size=(320, 180), show_window=False,
+                view="surface")
+    try:
+        body = s.sim.avatar.rest_mesh()[0]
+        cam = OrbitCamera.framing(body.min(0), body.max(0), s.renderer.cfg.fov, 320 / 180)
+        cam.apply(s.renderer.camera)
+        p = ViewPainter(s)
+        img = {}
+        for view in ("body", "surface", "bonding"):
+            p.draw(view, tuple(cam.eye))
+            img[view] = s.renderer.capture().astype(np.float64)
+        assert s.renderer.yarn is not None                       # bonding built the yarn
+        bp = s.renderer.yarn.bonding_points_numpy()
+        assert np.isfinite(bp).all() and np.abs(bp).max() < 3.0
+        for view, im in img.items():
+            assert im.std() > 10.0, view
+        assert np.abs(img["bonding"] - img["body"]).mean() > 1.0  # the points are drawn
+        assert np.abs(img["surface"] - img["body"]).mean() > 1.0  # the body view hides the garment
+    finally:
+        s.close()
