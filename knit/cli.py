@@ -294,14 +294,14 @@ def cmd_demo(args) -> int:
         return cmd_export(args, "out/demo.mp4")
     scene, clip = _load(args)
     size = args.size or (scene.render.width, scene.render.height)
-    from knit.export import check_output
+    from knit.export import check_file_output
     for flag, value, suffix in (("--screenshot", args.screenshot, ".png"),
                                 ("--log-json", args.log_json, ".json")):
         if value:
             path = Path(value)
             if path.suffix.lower() != suffix:
                 raise UsageError(f"{flag}: {path}: must be a {suffix} file")
-            check_output(path, create_parent=(path.parent == Path("out")))
+            check_file_output(path, create_parent=(path.parent == Path("out")))
     init_taichi(args.arch)
     from knit.session import Session
     session = Session(scene, clip, size=size, show_window=True, substeps=args.substeps,

@@ -52,6 +52,24 @@ def check_output(path: Path, create_parent: bool = False) -> None:
         raise OutputError(f"{path}: exists and is not a folder")
 
 
+def check_file_output(path: Path, create_parent: bool = False) -> None:
+    """Fail early on a single file we could not write (a screenshot, a log);
+    an existing file is replaced."""
+    path = Path(path)
+    parent = path.parent if path.parent != Path("") else Path(".")
+    if not parent.exists():
+        if create_parent:
+            parent.mkdir(parents=True, exist_ok=True)
+        else:
+            raise OutputError(f"{path}: folder {parent} does not exist")
+    if not parent.is_dir():
+        raise OutputError(f"{path}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK):
+        raise OutputError(f"{path}: no permission to write in {parent}")
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder, not a file")
+
+
 def atomic_write(out: Path, write) -> None:
     """write(tmp) to a temporary beside `out` (same suffix, so writers that go
     by it still work), then rename: no partial file at `out`, ever."""

@@ -319,3 +319,14 @@ def test_unreadable_scene_exits_2(tmp_path, capsys):
     p.chmod(0)
     assert main(["info", "--scene", str(p)]) == 2
     assert "permission denied" in capsys.readouterr().err
+
+
+def test_a_screenshot_or_log_may_replace_an_existing_file(tmp_path):
+    from knit.export import OutputError, check_file_output
+    shot = tmp_path / "shot.png"
+    shot.write_bytes(b"old")
+    check_file_output(shot)                                 # replaced, not refused
+    with pytest.raises(OutputError, match="is a folder"):
+        check_file_output(tmp_path)
+    with pytest.raises(OutputError, match="does not exist"):
+        check_file_output(tmp_path / "missing" / "shot.png")
