@@ -240,7 +240,7 @@ def fig_cuboid(ctx: Context):
     plt = _plt()
     from matplotlib.lines import Line2D
     from knit.particles import SpringType
-    arr, nv = ctx.springs, ctx.garment.vertex_count
+    arr = ctx.springs
     ids, parts, springs = cuboid_patch(ctx)
     x = arr.x
     centre = x[parts].mean(axis=0)

@@ -186,6 +186,9 @@ class KnitSim:
         self.clip_t = 0.0            # s into the clip after the settle frames
         self.clip_playing = True     # False: the clip holds its pose, physics runs on
         self.guard.last_energy = 0.0
+        if self.guard.halvings:      # a reset starts again at the step of the bound
+            self.guard.halvings = self.guard.good_frames = 0
+            self._set_substeps(self.base_substeps)
         self.model.set_state(x=self.rest_x, v=np.zeros_like(self.rest_x))
         self.model.a_source = None
         self.proxy.reset()
@@ -193,6 +196,7 @@ class KnitSim:
         self.proxy.begin_frame(*self.proxy_state())
         if self.layers is not None and self.layers.active:
             self.layers.promoted_until[:] = 0
+            self.layers.x_drift.fill(0.0)                     # no motion carried over
             self.layers.set_labels(self.layers.base_labels)   # reference shape: the rest state
 
     def proxy_state(self):

@@ -362,6 +362,11 @@ def add_parser(subparsers):
     s.add_argument("--soak-scene", default=PREVIEW_SCENE,
                    help=f"scene of the soak (default {PREVIEW_SCENE})")
     s.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the soak's posing")
+    s.add_argument("--failure", action="store_true",
+                   help="also chart where the hybrid fails: the near-rigid layer's error and "
+                        "the collision's penetration against the clip's speed and the "
+                        "substeps (stability.json 'near_rigid', 'collision'; "
+                        "stability_failure.png; several minutes, --quick: speeds 1x and 3x)")
     s.add_argument("--no-map", action="store_true",
                    help="skip the map (with --soak: keep the map already in stability.json)")
     return s
@@ -370,8 +375,8 @@ def add_parser(subparsers):
 def cmd(args) -> int:
     from knit.cli import UsageError, init_taichi
     from knit.export import OutputError
-    if args.no_map and not args.soak:
-        raise UsageError("--no-map: nothing to do without --soak")
+    if args.no_map and not (args.soak or args.failure):
+        raise UsageError("--no-map: nothing to do without --soak or --failure")
     scene = None
     if args.soak:
         from knit.config import load_scene
@@ -397,12 +402,47 @@ def cmd(args) -> int:
                     else "unstable for any dt (finite-horizon limit only)")
             print(f"{name}: {tail}")
         print(f"-> {out / 'stability.json'}, {out / 'stability.png'}")
+    if args.failure:
+        run_failure_stage(out, quick=args.quick, progress=progress)
+        print(f"-> {out / 'stability.json'} (near_rigid, collision), "
+              f"{out / 'stability_failure.png'}")
     if args.soak:
         soak = run_soak_stage(scene, out, frames=args.soak_frames, seed=args.seed,
                               progress=progress)
         print(soak_summary(soak))
         print(f"-> {out / 'stability.json'} (soak), {out / 'stability_soak.png'}")
     return 0
+
+
+def run_failure_stage(out_dir: Path, *, quick: bool, progress: bool = True) -> dict:
+    """knit.failure_maps on the preview garment, into stability.json (the rest
+    of the file kept) and stability_failure.png."""
+    from tqdm import tqdm
+    from knit import failure_maps as fm
+    from knit.config import load_scene
+    scene = load_scene(PREVIEW_SCENE)
+    speeds = (1.0, 3.0) if quick else fm.SPEEDS
+    with tqdm(total=fm.runs(speeds), desc="stability failure maps", unit="run",
+              disable=not progress) as bar:
+        near = fm.near_rigid_map(scene, speeds=speeds, progress=bar)
+        coll = fm.collision_map(scene, speeds=speeds, progress=bar)
+    path = Path(out_dir) / "stability.json"
+    try:
+        data = json.loads(path.read_text())
+        data = data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        data = {}
+    data["near_rigid"], data["collision"] = near, coll
+    atomic_write(path, lambda p: p.write_text(json.dumps(data, indent=2)))
+    fm.plot(near, coll, Path(out_dir) / "stability_failure.png")
+    for speed, a, b in zip(speeds, near["without_promotion"]["dev_p99"],
+                           near["with_promotion"]["dev_p99"]):
+        print(f"near-rigid at {speed:g}x: floating edges p99 {a * 100:.1f} % without "
+              f"promotion, {b * 100:.1f} % with")
+    for n, row in zip(coll["substeps"], coll["share_over_1mm"]):
+        print(f"collision, {n} substeps: vertices > 1 mm inside "
+              + ", ".join(f"{s * 100:.3f} % at {v:g}x" for v, s in zip(speeds, row)))
+    return data
 
 
 def run_soak_stage(scene, out_dir: Path, *, frames: int, seed: int = 0, progress: bool = True,

@@ -168,3 +168,12 @@ def test_soak_stage_writes_its_record_and_chart(ti_cpu, tmp_path, monkeypatch):
     assert img.shape[0] > 300 and img[..., :3].std() > 0.05
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == [
         "cache", "stability.json", "stability_soak.png"]
+
+
+def test_failure_maps_parse_and_refuse_no_map_alone(tmp_path):
+    """`stability --failure` is wired in; `--no-map` alone has nothing to do
+    (exit 2). The maps themselves run minutes (knit.failure_maps): not here."""
+    from knit.cli import main, make_parser
+    args = make_parser().parse_args(["stability", "--failure", "--no-map", "--out", str(tmp_path)])
+    assert args.failure and args.no_map
+    assert main(["stability", "--no-map", "--out", str(tmp_path)]) == 2
