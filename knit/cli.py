@@ -179,9 +179,12 @@ def make_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="measure speed")
     common(b)
     layered(b)
-    b.add_argument("--suite", default="core", choices=["core", "layers"],
+    b.add_argument("--suite", default="core", choices=["core", "layers", "accuracy"],
                    help="core: full physics against Taichi's cloth demo; layers: the "
-                        "hybrid frame against full physics on the same mesh")
+                        "hybrid frame against full physics on the same mesh; accuracy: "
+                        "speed against accuracy (reference, ratios, scaling, peers)")
+    b.add_argument("--quick", action="store_true",
+                   help="accuracy: the preview garment and a short clip (under 90 s)")
     b.add_argument("--out", default="out/bench", help="folder for bench.json")
     b.add_argument("--frames", type=_positive_int, default=30, help="frames to time")
     from knit import stability
@@ -383,6 +386,8 @@ def cmd_yarn(args) -> int:
 
 def cmd_bench(args) -> int:
     from knit.export import OutputError
+    if args.suite == "accuracy" and args.quick and not args.scene:
+        args.scene = str(ROOT / "assets" / "scenes" / "preview.toml")   # the smaller garment
     scene, clip = _load(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -391,6 +396,8 @@ def cmd_bench(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.suite == "layers":
         return _bench_layers(args, scene, clip, out, actual.name)
+    if args.suite == "accuracy":
+        return _bench_accuracy(args, scene, clip, out, actual.name)
     from knit.bench import run_core
     result = run_core(scene, clip, frames=args.frames, arch=actual.name, substeps=args.substeps)
     from knit.export import atomic_write
@@ -406,6 +413,16 @@ def cmd_bench(args) -> int:
     rounds = ", ".join(f"{r['ratio']:.2f}" for r in result["rounds"])
     print(f"ratio core/peer: {result['ratio_core_over_peer']:.2f} (median of rounds {rounds})"
           f"  -> {out / 'bench.json'}")
+    return 0
+
+
+def _bench_accuracy(args, scene, clip, out: Path, arch: str) -> int:
+    from knit import bench_accuracy
+    result = bench_accuracy.run(scene, clip, quick=args.quick, arch=arch)
+    written = bench_accuracy.write_outputs(result, out)
+    for line in bench_accuracy.summary(result):
+        print(line)
+    print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
 

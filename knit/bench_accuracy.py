@@ -1,0 +1,553 @@
+"""`bench --suite accuracy`: speed against accuracy (issue 7).
+
+    reference  full physics (ratios 1,0,0) on the uniform loop lattice at
+               REF_STEP_FACTOR times the automatic substeps, on the same clip
+    variants   the paper's stratification ratios and full physics at the
+               automatic step, all on the reference's mesh (vertex to vertex)
+
+All simulations are built first, then stepped in lockstep, frame by frame
+(reference, then each variant, in turn), so every one of them sees the same
+machine load at the same moment: on a shared machine single times wander,
+times measured side by side hold. ms per frame is the median over the
+timed frames (after the settle frames, which include the JIT compile);
+speedup is the reference's median over the variant's, both from this run.
+
+Accuracy, every frame, against the reference's frame:
+  error        distance of each vertex's inner particle (its material point)
+               to the reference's, mm: RMS over vertices and frames, and max
+  penetration  share of vertices whose inner particle is more than 1 mm inside
+               the body (the avatar's signed distance), mean over frames, %
+  wrinkles     Pearson correlation over vertices of the detail complexity
+               (knit.layers.detail_complexity: the normal part of the
+               umbrella Laplacian, ~|H| h^2) with the reference's, mean over frames
+
+Remeshing (knit.remesh) is not wired into the simulation yet: every run is
+"remesh": false and the remesh stage is absent.
+
+Scaling: the gauge (wale and course spacing, scaled together) varied so the
+loop count spans a range; full physics and the default hybrid, ms per frame
+only, and the log-log slope of ms per frame against loops.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+REF_STEP_FACTOR = 2             # the reference's substeps over the automatic ones
+INSIDE_MM = 1.0                 # a vertex deeper than this inside the body counts as penetrating
+STAGES = ("physics", "near_rigid", "layers", "guard", "pose")
+VARIANTS = (                    # (name, ratios tight/floating/loose)
+    ("hybrid 0.35/0.30/0.35", (0.35, 0.30, 0.35)),
+    ("hybrid 0.2/0.6/0.2", (0.2, 0.6, 0.2)),
+    ("hybrid 0.1/0.8/0.1", (0.1, 0.8, 0.1)),
+    ("hybrid 0.5/0/0.5", (0.5, 0.0, 0.5)),
+    ("floating only 0/1/0", (0.0, 1.0, 0.0)),
+    ("full, automatic step", (1.0, 0.0, 0.0)),
+)
+REFERENCE = "reference"
+
+
+@dataclasses.dataclass(kw_only=True)
+class Plan:
+    """What one run measures."""
+    clip_frames: int              # frames after the settle frames (timed and compared)
+    scaling_loops: tuple          # target loop counts of the extra lattice resolutions
+    scaling_frames: int           # timed frames per resolution (after 2 warm-up frames)
+    scaling_calibration: int      # hybrid calibration frames at a scaling resolution
+    yarn_repeats: int             # yarn-geometry updates per timed batch
+    peer_rounds: int              # core/peer rounds (light run_core)
+    quick: bool
+
+
+def make_plan(scene, clip, quick: bool) -> Plan:
+    if quick:
+        return Plan(clip_frames=15, scaling_loops=(1200,), scaling_frames=3,
+                    scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True)
+    one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
+    return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
+                scaling_frames=3, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
+                quick=False)
+
+
+# ---------------------------------------------------------------- measures (pure functions)
+
+def pearson(a: np.ndarray, b: np.ndarray) -> float:
+    """Correlation of two (n,) arrays; nan where either is constant."""
+    a = np.asarray(a, np.float64) - np.mean(a)
+    b = np.asarray(b, np.float64) - np.mean(b)
+    den = math.sqrt(float(a @ a) * float(b @ b))
+    return float(a @ b) / den if den > 0 else float("nan")
+
+
+def pareto_front(ms: list, err: list) -> list:
+    """Indices of the points no other point dominates (at most as slow and at
+    most as wrong, and better in one), both minimised; sorted by ms."""
+    pts = list(zip(ms, err))
+    front = [i for i, (t, e) in enumerate(pts)
+             if not any(t2 <= t and e2 <= e and (t2 < t or e2 < e) for t2, e2 in pts)]
+    return sorted(front, key=lambda i: pts[i][0])
+
+
+def loglog_slope(x, y) -> float:
+    """Least-squares slope of log y against log x (cost ~ x^slope)."""
+    return float(np.polyfit(np.log(np.asarray(x, float)), np.log(np.asarray(y, float)), 1)[0])
+
+
+def scaled_gauge(scene, loops_now: int, loops_target: int):
+    """The scene with wale and course spacing scaled by one factor so the
+    lattice holds about loops_target loops (loops ~ 1/(w c)); the yarn
+    diameter shrinks with them where it would no longer fit."""
+    s = math.sqrt(loops_now / loops_target)
+    g = scene.gauge
+    w, c = g.wale_spacing * s, g.course_spacing * s
+    gauge = dataclasses.replace(g, wale_spacing=w, course_spacing=c,
+                                yarn_diameter=min(g.yarn_diameter, 0.9 * min(w, c)))
+    return dataclasses.replace(scene, gauge=gauge)
+
+
+class Accuracy:
+    """Running error of one simulation against the reference, frame by frame."""
+
+    def __init__(self):
+        self.sq_sum, self.count, self.max_mm = 0.0, 0, 0.0
+        self.penetration, self.wrinkle = [], []
+
+    def add(self, ref: dict, state: dict):
+        d_mm = np.linalg.norm(state["x"] - ref["x"], axis=1) * 1e3
+        self.sq_sum += float(d_mm @ d_mm)
+        self.count += len(d_mm)
+        self.max_mm = max(self.max_mm, float(d_mm.max(initial=0.0)))
+        self.penetration.append(state["inside"])
+        r = pearson(state["detail"], ref["detail"])
+        if math.isfinite(r):
+            self.wrinkle.append(r)
+
+    def result(self) -> dict:
+        return {"rms_error_mm": math.sqrt(self.sq_sum / max(self.count, 1)),
+                "max_error_mm": self.max_mm,
+                "penetration_pct": 100.0 * float(np.mean(self.penetration)) if self.penetration else 0.0,
+                "wrinkle_corr": float(np.mean(self.wrinkle)) if self.wrinkle else float("nan")}
+
+
+def frame_state(sim, offset, nbr) -> dict:
+    """Material points (inner particles, (V,3) m), detail complexity (V,) m and
+    the share of vertices more than INSIDE_MM inside the body, of this frame."""
+    from knit.layers import detail_complexity
+    V = sim.vertex_count
+    x = sim.model.positions().astype(np.float64)
+    inner, outer = x[:V], x[V:2 * V]
+    d, _ = sim.avatar.sdf(inner, sim.pose, sim.root)
+    return {"x": inner, "detail": detail_complexity(inner, outer - inner, offset, nbr),
+            "inside": float(np.mean(d < -INSIDE_MM * 1e-3))}
+
+
+# ---------------------------------------------------------------- the lockstep run
+
+@contextlib.contextmanager
+def shared_build():
+    """Within: KnitSim builds the avatar once per mannequin and the garment
+    once per lattice (a copy each), instead of once per simulation. Both are
+    pure functions of the scene (numpy only) and take most of a build (ray
+    casting); every variant here shares them, so this only saves time."""
+    import copy
+    from knit import sim as sim_module
+    from knit.config import Layers
+    avatar0, garment0 = sim_module.Avatar, sim_module.build_garment
+    avatars, garments = {}, {}
+
+    def avatar(mannequin):
+        key = repr(mannequin)
+        if key not in avatars:
+            avatars[key] = avatar0(mannequin)
+        return avatars[key]
+
+    def garment(scene, av):
+        key = (repr(dataclasses.replace(scene, layers=Layers())), id(av))
+        if key not in garments:
+            garments[key] = garment0(scene, av)
+        return copy.deepcopy(garments[key])
+
+    sim_module.Avatar, sim_module.build_garment = avatar, garment
+    try:
+        yield
+    finally:
+        sim_module.Avatar, sim_module.build_garment = avatar0, garment0
+
+
+def _quiet() -> bool:
+    return os.environ.get("KNITSIM_PROGRESS") == "0"
+
+
+def _record(name, sim, ratios, times_s, stage_ms, acc: Accuracy, substeps) -> dict:
+    physical = int(sim.layers.n_phys) if sim.layers.active else int(sim.particle_count)
+    return {"name": name, "ratios": [float(r) for r in ratios], "remesh": False,
+            "loops": int(sim.garment.loop_count), "particles": physical,
+            "particles_total": int(sim.particle_count), "substeps": int(substeps),
+            "layers": sim.layers.counts(),
+            "ms_per_frame": float(np.median(times_s) * 1e3),
+            "ms_per_frame_mean": float(np.mean(times_s) * 1e3),
+            "stage_ms": stage_ms, **acc.result()}
+
+
+def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
+    """(reference record, run records with the reference first, the full-auto sim
+    and a yarn geometry for later stages)."""
+    from tqdm import tqdm
+    from knit.layers import vertex_adjacency
+    from knit.guard import SimulationError
+    from knit.sim import KnitSim, StageTimes
+    from knit.yarn import time_update
+    builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
+                  unit="sim", disable=_quiet())
+    sims = []
+    with shared_build():
+        for name, ratios in VARIANTS:
+            sims.append((name, ratios, KnitSim(scene, clip, ratios=ratios)))
+            builds.update()
+        full_auto = sims[-1][2]
+        ref = KnitSim(scene, clip, substeps=REF_STEP_FACTOR * full_auto.substeps,
+                      ratios=(1.0, 0.0, 0.0))
+        builds.update()
+    builds.close()
+    sims.insert(0, (REFERENCE, (1.0, 0.0, 0.0), ref))
+    offset, nbr = vertex_adjacency(ref.garment.faces, ref.vertex_count)
+    settle = scene.simulation.settle_frames
+    total = settle + plan.clip_frames
+    acc = {name: Accuracy() for name, _, _ in sims}
+    times = {name: [] for name, _, _ in sims}
+    failed = {}
+    for frame in tqdm(range(1, total + 1), desc="bench accuracy (lockstep frames)",
+                      unit="frame", disable=_quiet()):
+        if frame == settle + 1:                    # the timed window starts
+            for _, _, sim in sims:
+                sim.times = StageTimes()
+        states = {}
+        for name, _, sim in sims:
+            if name in failed:
+                continue
+            t0 = time.perf_counter()
+            try:
+                sim.step()
+            except SimulationError as e:           # recorded, the others go on
+                failed[name] = f"frame {frame}: {e}"
+                continue
+            if frame > settle:
+                times[name].append(time.perf_counter() - t0)
+            states[name] = frame_state(sim, offset, nbr)
+        if REFERENCE in states:
+            for name, state in states.items():
+                acc[name].add(states[REFERENCE], state)
+    yg = yarn_geometry(ref, scene)                 # one for all: the same lattice
+    yarn = {}
+    records = []
+    for name, ratios, sim in sims:
+        stage = dict(sim.times.per_frame())
+        if name in failed:
+            rec = {"name": name, "ratios": list(ratios), "remesh": False, "error": failed[name]}
+            records.append(rec)
+            continue
+        y = time_update(yg, sim.model.x, camera_pos=tuple(scene.render.camera_position),
+                        repeats=plan.yarn_repeats)       # yarn geometry on the final state
+        yarn = y if name == REFERENCE else yarn
+        stage["yarn"] = float(y["ms_per_frame"])
+        stage["render"] = None                 # rasterising excluded
+        stage["remesh"] = None                 # not wired into the simulation
+        records.append(_record(name, sim, ratios, times[name], stage, acc[name], sim.substeps))
+    ref_ms = records[0]["ms_per_frame"]
+    for r in records:
+        if "ms_per_frame" in r:
+            r["speedup"] = ref_ms / r["ms_per_frame"]
+            r["ms_per_frame_with_yarn"] = r["ms_per_frame"] + r["stage_ms"]["yarn"]
+    reference = {"name": REFERENCE, "ratios": [1.0, 0.0, 0.0], "remesh": False,
+                 "substeps": int(ref.substeps), "automatic_substeps": int(full_auto.substeps),
+                 "step_factor": REF_STEP_FACTOR, "dt": float(ref.dt), "loops": int(ref.garment.loop_count),
+                 "vertices": int(ref.vertex_count), "particles": int(ref.particle_count),
+                 "ms_per_frame": ref_ms, "frames": total, "settle_frames": settle,
+                 "timed_frames": plan.clip_frames, "clip": clip_name(clip, scene),
+                 "yarn": yarn}
+    return reference, records, {"full_auto": full_auto, "sims": sims}
+
+
+def yarn_geometry(sim, scene):
+    """The yarn-geometry stage of knit.bench.run_yarn (default level of detail and
+    camera), built once; time_update times it on any simulation of this lattice."""
+    from knit.chart import pattern_chart
+    from knit.session import DEFAULT_YARN_BUDGET
+    from knit.yarn import YarnGeometry
+    return YarnGeometry(sim.garment, pattern_chart(scene.pattern), scene.gauge,
+                        budget_triangles=DEFAULT_YARN_BUDGET, base_color=scene.render.garment_color)
+
+
+def clip_name(clip, scene) -> str:
+    return str(getattr(clip, "name", None) or scene.motion)
+
+
+# ---------------------------------------------------------------- scaling, peers, core
+
+def run_scaling(scene, clip, plan: Plan, base: list) -> list:
+    """ms per frame against loops for full physics and the default hybrid. `base`:
+    points already measured on the scene's own lattice (from the lockstep run)."""
+    from tqdm import tqdm
+    from knit.sim import KnitSim
+    points = list(base)
+    loops_now = base[0]["loops"]
+    hybrid_ratios = tuple(scene.layers.ratios)
+    for target in tqdm(plan.scaling_loops, desc="bench accuracy (scaling)", unit="lattice",
+                       disable=_quiet()):
+        s = scaled_gauge(scene, loops_now, target)
+        s = dataclasses.replace(s, layers=dataclasses.replace(
+            s.layers, calibration_frames=plan.scaling_calibration))
+        pair = [("full", (1.0, 0.0, 0.0)), ("hybrid", hybrid_ratios)]
+        with shared_build():
+            sims = [(kind, KnitSim(s, clip, ratios=r)) for kind, r in pair]
+        for _ in range(2):                             # warm-up (and the first JIT)
+            for _, sim in sims:
+                sim.step()
+        t = {kind: [] for kind, _ in sims}
+        for _ in range(plan.scaling_frames):           # alternately, as in the lockstep
+            for kind, sim in sims:
+                t0 = time.perf_counter()
+                sim.step()
+                t[kind].append(time.perf_counter() - t0)
+        for kind, sim in sims:
+            points.append({"model": kind, "ratios": [float(r) for r in sim.layers.ratios],
+                           "loops": int(sim.garment.loop_count), "vertices": int(sim.vertex_count),
+                           "particles": int(sim.layers.n_phys if sim.layers.active
+                                            else sim.particle_count),
+                           "substeps": int(sim.substeps),
+                           "wale_spacing": s.gauge.wale_spacing,
+                           "course_spacing": s.gauge.course_spacing,
+                           "ms_per_frame": float(np.median(t[kind]) * 1e3)})
+        del sims
+    return sorted(points, key=lambda p: (p["model"], p["loops"]))
+
+
+def scaling_fits(points: list) -> dict:
+    out = {}
+    for kind in ("full", "hybrid"):
+        pts = [p for p in points if p["model"] == kind]
+        if len(pts) >= 2:
+            out[kind] = {"slope": loglog_slope([p["loops"] for p in pts],
+                                               [p["ms_per_frame"] for p in pts]),
+                         "slope_per_substep": loglog_slope(
+                             [p["loops"] for p in pts],
+                             [p["ms_per_frame"] / p["substeps"] for p in pts])}
+    return out
+
+
+def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
+    """run_core's measurement in a light form: the full-physics simulation of
+    the lockstep run (already settled and compiled) timed, then Taichi's cloth
+    demo at the same particle count in its own process, alternately for
+    peer_rounds rounds; the median round's ratio."""
+    from knit.bench import _timed, run_peer_process
+    n_p, n_sub = full_auto.particle_count, full_auto.substeps
+    rounds = []
+    for _ in range(plan.peer_rounds):
+        t = _timed(full_auto.step, 2 if plan.quick else 3)
+        peer = run_peer_process(n_p, arch)
+        ours = t * 1e9 / (n_p * n_sub)
+        rounds.append({"ratio": ours / peer["ns_per_particle_substep"], "ms_per_frame": t * 1e3,
+                       "ns_per_particle_substep": ours, "peer": peer})
+    mid = sorted(rounds, key=lambda r: r["ratio"])[len(rounds) // 2]
+    core = {"particles": int(n_p), "springs": int(full_auto.spring_count), "substeps": int(n_sub),
+            "loops": int(full_auto.garment.loop_count), "ms_per_frame": mid["ms_per_frame"],
+            "ns_per_particle_substep": mid["ns_per_particle_substep"],
+            "peer_ns_per_particle_substep": mid["peer"]["ns_per_particle_substep"],
+            "ratio_core_over_peer": mid["ratio"],
+            "method": f"full physics at the automatic step timed (best of 3 batches), then the "
+                      f"peer in a fresh process; {plan.peer_rounds} round(s), median ratio",
+            "rounds": [{k: r[k] for k in ("ratio", "ms_per_frame", "ns_per_particle_substep")}
+                       | {"peer_ns_per_particle_substep": r["peer"]["ns_per_particle_substep"]}
+                       for r in rounds]}
+    peers = [dict(mid["peer"], our_ns_per_particle_substep=mid["ns_per_particle_substep"],
+                  ratio_ours_over_peer=mid["ratio"])]
+    return peers, core
+
+
+# ---------------------------------------------------------------- the whole suite
+
+def run(scene, clip, *, quick: bool, arch: str) -> dict:
+    from knit.bench import machine
+    plan = make_plan(scene, clip, quick)
+    t_start = time.perf_counter()
+    reference, runs, live = run_variants(scene, clip, plan)
+    ok = [r for r in runs if "ms_per_frame" in r]
+    front = pareto_front([r["ms_per_frame"] for r in ok], [r["rms_error_mm"] for r in ok])
+    for i, r in enumerate(ok):
+        r["pareto"] = i in front
+    default = tuple(float(x) for x in scene.layers.ratios)
+    base = []
+    for r in ok:
+        if r["name"] == "full, automatic step":
+            base.append({"model": "full", "ratios": r["ratios"], "loops": r["loops"],
+                         "particles": r["particles"], "substeps": r["substeps"],
+                         "wale_spacing": scene.gauge.wale_spacing,
+                         "course_spacing": scene.gauge.course_spacing,
+                         "ms_per_frame": r["ms_per_frame"]})
+        elif tuple(r["ratios"]) == default:
+            base.append({"model": "hybrid", "ratios": r["ratios"], "loops": r["loops"],
+                         "particles": r["particles"], "substeps": r["substeps"],
+                         "wale_spacing": scene.gauge.wale_spacing,
+                         "course_spacing": scene.gauge.course_spacing,
+                         "ms_per_frame": r["ms_per_frame"]})
+    peers, core = run_core_light(live["full_auto"], plan, arch)
+    del live
+    scaling = run_scaling(scene, clip, plan, base)
+    return {"machine": dict(machine(), arch=arch), "suite": "accuracy", "quick": quick,
+            "scene": scene.name, "clip": clip_name(clip, scene),
+            "method": ("all runs built first, then stepped in lockstep frame by frame "
+                       "(reference, then each variant) so they share the machine's load; "
+                       "ms_per_frame = median over the frames after the settle frames; "
+                       "speedup = reference ms_per_frame / run ms_per_frame, this run; "
+                       "errors over every frame (settle included), vertex to vertex on the "
+                       "same lattice; remeshing is not wired into the simulation yet, so every "
+                       "run is remesh: false"),
+            "reference": reference, "runs": runs, "pareto": [ok[i]["name"] for i in front],
+            "scaling": scaling, "scaling_fit": scaling_fits(scaling),
+            "peers": peers, "core": core, "wall_s": time.perf_counter() - t_start}
+
+
+def write_outputs(result: dict, out: Path) -> list:
+    """bench.json, speed_accuracy.png, table1.md and scaling.png, each atomically."""
+    from knit.export import atomic_write
+    atomic_write(out / "bench.json", lambda p: p.write_text(json.dumps(result, indent=2)))
+    atomic_write(out / "table1.md", lambda p: p.write_text(table1(result)))
+    plot_speed_accuracy(result, out / "speed_accuracy.png")
+    plot_scaling(result, out / "scaling.png")
+    return [out / n for n in ("bench.json", "speed_accuracy.png", "table1.md", "scaling.png")]
+
+
+def table1(result: dict) -> str:
+    """The paper's Table 1 redone: time per frame and speedup per stratification ratio."""
+    ref = result["reference"]
+    full = next((r for r in result["runs"] if r["name"] == "full, automatic step"), None)
+    lines = [f"# Table 1, redone ({result['scene']}, clip {result['clip']}, "
+             f"{ref['loops']} loops, {ref['timed_frames']} timed frames)", "",
+             f"Reference: full physics at {ref['substeps']} substeps ({ref['step_factor']}x the "
+             f"automatic {ref['automatic_substeps']}). No run remeshes (not wired yet). "
+             "Rasterising excluded; yarn geometry in its own column.", "",
+             "| ratios tight/floating/loose | physical particles | substeps | ms/frame | "
+             "physics | near-rigid | yarn | speedup vs reference | speedup vs full (auto step) "
+             "| RMS error mm | max error mm | penetration % | wrinkle corr |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in result["runs"]:
+        if "ms_per_frame" not in r:
+            lines.append(f"| {'/'.join(f'{x:g}' for x in r['ratios'])} | failed: {r['error']} |"
+                         + " |" * 11)
+            continue
+        s = r["stage_ms"]
+        vs_full = full["ms_per_frame"] / r["ms_per_frame"] if full else float("nan")
+        label = "/".join(f"{x:g}" for x in r["ratios"]) + (" (reference)" if r["name"] == REFERENCE else "")
+        lines.append(f"| {label} | {r['particles']} | {r['substeps']} | {r['ms_per_frame']:.1f} | "
+                     f"{s['physics']:.1f} | {s['near_rigid']:.1f} | {s['yarn']:.1f} | "
+                     f"{r['speedup']:.2f}x | {vs_full:.2f}x | {r['rms_error_mm']:.2f} | "
+                     f"{r['max_error_mm']:.1f} | {r['penetration_pct']:.2f} | "
+                     f"{r['wrinkle_corr']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _plain_ticks(ax, x: bool = False):
+    """Log axes labelled 20, 50, 100 instead of 2x10^1."""
+    from matplotlib.ticker import FuncFormatter
+    fmt = FuncFormatter(lambda v, _: f"{v:g}")
+    axes = (ax.yaxis, ax.xaxis) if x else (ax.yaxis,)
+    for a in axes:
+        a.set_major_formatter(fmt)
+        a.set_minor_formatter(fmt)
+
+
+def plot_speed_accuracy(result: dict, path: Path) -> None:
+    from knit.export import atomic_write
+    plt = _plt()
+    ok = [r for r in result["runs"] if "ms_per_frame" in r]
+    fig, ax = plt.subplots(figsize=(7.5, 5), dpi=110)
+    for r in ok:
+        on = r.get("pareto")
+        ax.scatter(r["rms_error_mm"], r["ms_per_frame"], s=55 if on else 35,
+                   c="tab:red" if on else "tab:gray", zorder=3, edgecolors="k", linewidths=0.5)
+        ax.annotate(r["name"], (r["rms_error_mm"], r["ms_per_frame"]), textcoords="offset points",
+                    xytext=(6, 4), fontsize=8)
+    front = sorted((r for r in ok if r.get("pareto")), key=lambda r: r["rms_error_mm"])
+    if len(front) > 1:
+        ax.step([r["rms_error_mm"] for r in front], [r["ms_per_frame"] for r in front],
+                where="post", color="tab:red", lw=1.2, label="Pareto front", zorder=2)
+    ax.set_yscale("log")
+    _plain_ticks(ax)
+    ax.set_xlabel("RMS error of the material points against the reference, mm")
+    ax.set_ylabel("ms per frame (simulation, median)")
+    ref = result["reference"]
+    ax.set_title(f"Speed against accuracy: {result['scene']}, {ref['loops']} loops "
+                 f"(remeshing not wired: all runs remesh off)", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p))
+    plt.close(fig)
+
+
+def plot_scaling(result: dict, path: Path) -> None:
+    from knit.export import atomic_write
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    fits = result.get("scaling_fit", {})
+    for kind, colour in (("full", "tab:blue"), ("hybrid", "tab:orange")):
+        pts = [p for p in result["scaling"] if p["model"] == kind]
+        if not pts:
+            continue
+        x = np.array([p["loops"] for p in pts], float)
+        y = np.array([p["ms_per_frame"] for p in pts], float)
+        slope = fits.get(kind, {}).get("slope")
+        label = f"{kind}" + (f": slope {slope:.2f}" if slope is not None else "")
+        ax.loglog(x, y, "o", color=colour, label=label)
+        if slope is not None:
+            k, b = np.polyfit(np.log(x), np.log(y), 1)
+            xs = np.geomspace(x.min(), x.max(), 20)
+            ax.loglog(xs, np.exp(b) * xs ** k, "-", color=colour, lw=1)
+    _plain_ticks(ax, x=True)
+    ax.set_xlabel("loops (gauge varied)")
+    ax.set_ylabel("ms per frame (simulation, median)")
+    ax.set_title(f"Scaling with loop count ({result['scene']} garment)", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=9)
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p))
+    plt.close(fig)
+
+
+def summary(result: dict) -> list:
+    """Lines for stdout."""
+    ref = result["reference"]
+    out = [f"reference: full physics, {ref['substeps']} substeps ({ref['step_factor']}x auto), "
+           f"{ref['loops']} loops, {ref['ms_per_frame']:.1f} ms/frame; remeshing not wired "
+           f"(all runs remesh: false)"]
+    for r in result["runs"]:
+        if "ms_per_frame" not in r:
+            out.append(f"  {r['name']:<24} failed: {r['error']}")
+            continue
+        out.append(f"  {r['name']:<24} {r['ms_per_frame']:8.1f} ms/frame  x{r['speedup']:5.2f}  "
+                   f"RMS {r['rms_error_mm']:6.2f} mm  max {r['max_error_mm']:6.1f} mm  "
+                   f"pen {r['penetration_pct']:5.2f} %  wrinkle r {r['wrinkle_corr']:.3f}"
+                   f"{'  (front)' if r.get('pareto') else ''}")
+    fits = result["scaling_fit"]
+    out.append("scaling slope (ms/frame vs loops): " + ", ".join(
+        f"{k} {v['slope']:.2f} ({v['slope_per_substep']:.2f} per substep)" for k, v in fits.items()))
+    c = result["core"]
+    out.append(f"core: {c['ns_per_particle_substep']:.2f} ns/particle-substep, peer (taichi cloth "
+               f"demo, {result['peers'][0]['particles']} particles) "
+               f"{c['peer_ns_per_particle_substep']:.2f}: ratio {c['ratio_core_over_peer']:.2f}")
+    return out

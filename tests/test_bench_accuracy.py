@@ -1,0 +1,121 @@
+"""`bench --suite accuracy --quick`: the files, the bench.json schema of issue 7
+part 8, and relations that must hold whatever the machine's speed (never a
+timing against a threshold). One quick run per module (under 90 s)."""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from knit.bench_accuracy import loglog_slope, pareto_front, pearson
+
+ROOT = Path(__file__).resolve().parent.parent
+RUN_KEYS = {"name", "ratios", "remesh", "loops", "particles", "ms_per_frame", "stage_ms",
+            "speedup", "rms_error_mm", "max_error_mm", "penetration_pct", "wrinkle_corr"}
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench_accuracy")
+    env = dict(os.environ, KNITSIM_PROGRESS="0", KNITSIM_CACHE=str(out / "cache"))
+    r = subprocess.run([sys.executable, str(ROOT / "main.py"), "bench", "--suite", "accuracy",
+                        "--quick", "--arch", "cpu", "--out", str(out / "bench")],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return out / "bench", json.loads((out / "bench" / "bench.json").read_text()), r.stdout
+
+
+def test_files_written(quick):
+    folder, _, stdout = quick
+    for name in ("bench.json", "speed_accuracy.png", "table1.md", "scaling.png"):
+        assert (folder / name).stat().st_size > 0, name
+    assert not list(folder.glob(".*partial*"))
+    assert "reference" in stdout and "scaling slope" in stdout
+
+
+def test_schema(quick):
+    _, d, _ = quick
+    for key in ("machine", "reference", "runs", "scaling", "peers", "core"):
+        assert key in d
+    assert {"ms_per_frame", "substeps", "automatic_substeps"} <= set(d["reference"])
+    for r in d["runs"]:
+        assert RUN_KEYS <= set(r), RUN_KEYS - set(r)
+        assert r["remesh"] is False                    # remeshing is not wired yet
+        assert len(r["ratios"]) == 3 and abs(sum(r["ratios"]) - 1) < 1e-6
+        assert {"physics", "near_rigid", "layers", "guard", "pose", "yarn"} <= set(r["stage_ms"])
+    ratios = {tuple(r["ratios"]) for r in d["runs"]}
+    for want in ((0.35, 0.30, 0.35), (0.2, 0.6, 0.2), (0.1, 0.8, 0.1), (0.5, 0.0, 0.5),
+                 (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):
+        assert want in ratios
+    assert d["peers"][0]["particles"] > 0 and d["core"]["ns_per_particle_substep"] > 0
+
+
+def test_reference_and_full_auto_errors(quick):
+    _, d, _ = quick
+    runs = {r["name"]: r for r in d["runs"]}
+    ref, auto = runs["reference"], runs["full, automatic step"]
+    assert ref["rms_error_mm"] == 0 and ref["max_error_mm"] == 0 and ref["speedup"] == 1
+    assert ref["wrinkle_corr"] == pytest.approx(1.0)
+    assert d["reference"]["substeps"] == 2 * d["reference"]["automatic_substeps"] == 2 * auto["substeps"]
+    # the same model at twice the step: a small but nonzero difference
+    assert 0 < auto["rms_error_mm"] < 10
+    assert auto["max_error_mm"] >= auto["rms_error_mm"]
+
+
+def test_relations(quick):
+    _, d, _ = quick
+    ref_ms = d["reference"]["ms_per_frame"]
+    for r in d["runs"]:
+        assert r["speedup"] == pytest.approx(ref_ms / r["ms_per_frame"], rel=1e-9)
+        assert 0 <= r["penetration_pct"] <= 100
+        assert -1 <= r["wrinkle_corr"] <= 1
+        assert 0 < r["particles"] <= r["particles_total"]
+    ok = [r for r in d["runs"] if "ms_per_frame" in r]
+    front = [r for r in ok if r["pareto"]]
+    assert front and sorted(d["pareto"]) == sorted(r["name"] for r in front)
+    for f in front:                                  # nothing dominates a front point
+        assert not any(o["ms_per_frame"] <= f["ms_per_frame"] and o["rms_error_mm"] <= f["rms_error_mm"]
+                       and (o["ms_per_frame"] < f["ms_per_frame"] or o["rms_error_mm"] < f["rms_error_mm"])
+                       for o in ok)
+    for o in ok:                                     # and every other point is dominated
+        if not o["pareto"]:
+            assert any(f["ms_per_frame"] <= o["ms_per_frame"] and f["rms_error_mm"] <= o["rms_error_mm"]
+                       for f in front)
+
+
+def test_scaling(quick):
+    _, d, _ = quick
+    for kind in ("full", "hybrid"):
+        pts = [p for p in d["scaling"] if p["model"] == kind]
+        assert len({p["loops"] for p in pts}) >= 2
+        assert math.isfinite(d["scaling_fit"][kind]["slope"])
+
+
+def test_table1_lists_every_ratio(quick):
+    folder, d, _ = quick
+    text = (folder / "table1.md").read_text()
+    for r in d["runs"]:
+        assert "/".join(f"{x:g}" for x in r["ratios"]) in text
+
+
+def test_measures_by_closed_form():
+    assert pearson([1, 2, 3], [2, 4, 6]) == pytest.approx(1.0)
+    assert pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+    assert math.isnan(pearson([1, 1, 1], [1, 2, 3]))
+    assert loglog_slope([1, 10, 100], [5, 50, 500]) == pytest.approx(1.0)
+    assert loglog_slope([1, 2, 4], [1, 4, 16]) == pytest.approx(2.0)
+    # (ms, err): (3, 3) is dominated by (2, 2); ties dominate neither way
+    assert pareto_front([1, 2, 3, 5], [5, 2, 3, 0]) == [0, 1, 3]
+    assert pareto_front([1, 1], [2, 2]) == [0, 1]
+
+
+def test_output_folder_error_exits_2(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    env = dict(os.environ, KNITSIM_PROGRESS="0")
+    r = subprocess.run([sys.executable, str(ROOT / "main.py"), "bench", "--suite", "accuracy",
+                        "--quick", "--out", str(blocker)], capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and "not a folder" in r.stderr
