@@ -35,7 +35,10 @@ from knit.avatar import BONE_COUNT, JOINT_LIMITS
 from knit.demo_ui import critically_damped, driven_joints, rss_mb
 
 MAX_SPEED = 20.0          # m/s; a posed wrist peaks near 9 m/s (2.6 rad x 12/s / e x 0.75 m)
-MAX_STRETCH = 2.0         # l / rest; knitwear stretches to perhaps 2x
+MAX_STRETCH = 10.0        # l / rest of the worst spring: the runtime guard's blow-up limit
+                          # (a pinched graft spring reaches 4-7x under extreme posing)
+FABRIC_STRETCH = 2.0      # l / rest of the 99.9th-percentile spring: knitwear stretches to
+                          # perhaps 2x
 ENERGY_GROWTH = 10.0      # last-quarter peak energy / first-quarter peak
 MEMORY_LIMIT_MB = 50.0    # RSS growth over the rendered frames, beyond GGUI's own
 RENDER_FRAMES = 3000
@@ -43,6 +46,7 @@ WARMUP_FRAMES = 100       # rendered before the RSS reference (kernels compile, 
 SERIES_POINTS = 2000      # at most this many points per chart series
 
 SOAK_BOUNDS = {"max_speed_m_s": MAX_SPEED, "max_stretch": MAX_STRETCH,
+               "stretch_p999": FABRIC_STRETCH,
                "energy_growth": ENERGY_GROWTH, "memory_excess_mb": MEMORY_LIMIT_MB}
 
 
@@ -129,6 +133,8 @@ def frame_stats(model, gravity) -> dict:
     return {"finite": finite,
             "max_speed": float(np.sqrt(speed2.max())) if finite else math.inf,
             "max_stretch": float((length / h.spring_rest).max()) if finite else math.inf,
+            "stretch_p999": (float(np.percentile(length / h.spring_rest, 99.9)) if finite
+                             else math.inf),
             "energy": float(0.5 * np.sum(m * speed2)
                             + 0.5 * np.sum(h.spring_k * (length - h.spring_rest) ** 2)),
             "gravity_energy": float(-np.sum(m * (x @ np.asarray(gravity, np.float64))))}
@@ -201,7 +207,7 @@ def run_soak(scene, *, frames: int = 10_000, render_frames: int = RENDER_FRAMES,
     sim = session.sim
     poser = MousePoser(seed)
     body_prev = sim.body_vertices()
-    names = ("max_speed", "max_stretch", "energy", "body_speed", "rss_mb")
+    names = ("max_speed", "max_stretch", "stretch_p999", "energy", "body_speed", "rss_mb")
     rec = {k: np.full(frames, np.nan) for k in names}
     failures, rss_marks = [], {}
     bar = tqdm(range(1, frames + 1), desc="stability soak", unit="frame", disable=not progress,
@@ -221,7 +227,7 @@ def run_soak(scene, *, frames: int = 10_000, render_frames: int = RENDER_FRAMES,
                 failures.append({"frame": f, "problem": problem, "nonfinite": "NaN" in problem})
                 _reset(sim, poser)
             else:
-                for k in ("max_speed", "max_stretch", "energy"):
+                for k in ("max_speed", "max_stretch", "stretch_p999", "energy"):
                     rec[k][f - 1] = stats[k]
             body = sim.body_vertices()
             if not problem:                   # a reset jumps the body: no speed
@@ -282,6 +288,8 @@ def _record(scene, sim, poser, rec, failures, *, seed, size, warmup, render_fram
         "max_body_speed_m_s": peak("body_speed"),
         "frames_over_speed_bound": int(np.sum(rec["max_speed"][ok] > MAX_SPEED)),
         "frames_over_stretch_bound": int(np.sum(rec["max_stretch"][ok] > MAX_STRETCH)),
+        "stretch_p999": peak("stretch_p999"),
+        "frames_over_fabric_stretch": int(np.sum(rec["stretch_p999"][ok] > FABRIC_STRETCH)),
         "energy_peak_first_quarter_j": e_first, "energy_peak_last_quarter_j": e_last,
         "energy_growth": e_last / e_first if e_first > 0 else None,
         "gestures": poser.gestures,
@@ -310,6 +318,7 @@ def _record(scene, sim, poser, rec, failures, *, seed, size, warmup, render_fram
         "no_failed_frames": not failures,
         "max_speed": ok.any() and results["max_speed_m_s"] <= MAX_SPEED,
         "max_stretch": ok.any() and results["max_stretch"] <= MAX_STRETCH,
+        "stretch_p999": ok.any() and results["stretch_p999"] <= FABRIC_STRETCH,
         "energy_growth": results["energy_growth"] is not None and results["energy_growth"] <= ENERGY_GROWTH,
         "memory": excess is not None and excess <= MEMORY_LIMIT_MB,
     }
