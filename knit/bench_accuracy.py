@@ -68,11 +68,11 @@ class Plan:
 
 def make_plan(scene, clip, quick: bool) -> Plan:
     if quick:
-        return Plan(clip_frames=15, scaling_loops=(1200,), scaling_frames=3,
+        return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
                     scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True)
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
-                scaling_frames=3, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
+                scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
                 quick=False)
 
 
@@ -221,7 +221,9 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     settle = scene.simulation.settle_frames
     total = settle + plan.clip_frames
     acc = {name: Accuracy() for name, _, _ in sims}
+    acc_clip = {name: Accuracy() for name, _, _ in sims}     # the frames after the settle only
     times = {name: [] for name, _, _ in sims}
+    stage_rows = {name: [] for name, _, _ in sims}            # per timed frame, ms per stage
     failed = {}
     for frame in tqdm(range(1, total + 1), desc="bench accuracy (lockstep frames)",
                       unit="frame", disable=_quiet()):
@@ -232,6 +234,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
         for name, _, sim in sims:
             if name in failed:
                 continue
+            before = _stage_totals(sim.times)
             t0 = time.perf_counter()
             try:
                 sim.step()
@@ -240,15 +243,19 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
                 continue
             if frame > settle:
                 times[name].append(time.perf_counter() - t0)
+                stage_rows[name].append(_stage_totals(sim.times) - before)
             states[name] = frame_state(sim, offset, nbr)
         if REFERENCE in states:
             for name, state in states.items():
                 acc[name].add(states[REFERENCE], state)
+                if frame > settle:
+                    acc_clip[name].add(states[REFERENCE], state)
     yg = yarn_geometry(ref, scene)                 # one for all: the same lattice
     yarn = {}
     records = []
     for name, ratios, sim in sims:
-        stage = dict(sim.times.per_frame())
+        rows = np.array(stage_rows[name]).reshape(-1, len(STAGES))
+        stage = {k: float(np.median(rows[:, i])) for i, k in enumerate(STAGES)}
         if name in failed:
             rec = {"name": name, "ratios": list(ratios), "remesh": False, "error": failed[name]}
             records.append(rec)
@@ -260,6 +267,9 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
         stage["render"] = None                 # rasterising excluded
         stage["remesh"] = None                 # not wired into the simulation
         records.append(_record(name, sim, ratios, times[name], stage, acc[name], sim.substeps))
+        records[-1]["after_settle"] = acc_clip[name].result()   # the clip frames alone
+        records[-1]["stage_ms_mean"] = {k: float(np.mean(rows[:, i])) for i, k in enumerate(STAGES)}
+        records[-1]["guard_recoveries"] = int(sim.guard.recoveries)
     ref_ms = records[0]["ms_per_frame"]
     for r in records:
         if "ms_per_frame" in r:
@@ -273,6 +283,11 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
                  "timed_frames": plan.clip_frames, "clip": clip_name(clip, scene),
                  "yarn": yarn}
     return reference, records, {"full_auto": full_auto, "sims": sims}
+
+
+def _stage_totals(times) -> np.ndarray:
+    """The accumulated ms of each of STAGES, so a frame's share is a difference."""
+    return np.array([getattr(times, k) for k in STAGES], np.float64)
 
 
 def yarn_geometry(sim, scene):
@@ -324,8 +339,11 @@ def run_scaling(scene, clip, plan: Plan, base: list) -> list:
                            "substeps": int(sim.substeps),
                            "wale_spacing": s.gauge.wale_spacing,
                            "course_spacing": s.gauge.course_spacing,
-                           "ms_per_frame": float(np.median(t[kind]) * 1e3)})
+                           "ms_per_frame": float(np.median(t[kind]) * 1e3),
+                           "guard_recoveries": int(sim.guard.recoveries)})
         del sims
+    for p in points:
+        p["ns_per_particle_substep"] = p["ms_per_frame"] * 1e6 / (p["particles"] * p["substeps"])
     return sorted(points, key=lambda p: (p["model"], p["loops"]))
 
 
@@ -377,6 +395,9 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
 def run(scene, clip, *, quick: bool, arch: str) -> dict:
     from knit.bench import machine
     plan = make_plan(scene, clip, quick)
+    if quick and not scene.layers.calibration_frames:       # settle + 10 frames, not a whole clip
+        scene = dataclasses.replace(scene, layers=dataclasses.replace(
+            scene.layers, calibration_frames=scene.simulation.settle_frames + 10))
     t_start = time.perf_counter()
     reference, runs, live = run_variants(scene, clip, plan)
     ok = [r for r in runs if "ms_per_frame" in r]
@@ -405,7 +426,8 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
             "scene": scene.name, "clip": clip_name(clip, scene),
             "method": ("all runs built first, then stepped in lockstep frame by frame "
                        "(reference, then each variant) so they share the machine's load; "
-                       "ms_per_frame = median over the frames after the settle frames; "
+                       "ms_per_frame and stage_ms = medians over the frames after the settle "
+                       "frames (stage_ms_mean: means); "
                        "speedup = reference ms_per_frame / run ms_per_frame, this run; "
                        "errors over every frame (settle included), vertex to vertex on the "
                        "same lattice; remeshing is not wired into the simulation yet, so every "
@@ -436,12 +458,12 @@ def table1(result: dict) -> str:
              "Rasterising excluded; yarn geometry in its own column.", "",
              "| ratios tight/floating/loose | physical particles | substeps | ms/frame | "
              "physics | near-rigid | yarn | speedup vs reference | speedup vs full (auto step) "
-             "| RMS error mm | max error mm | penetration % | wrinkle corr |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| RMS error mm | RMS after settle mm | max error mm | penetration % | wrinkle corr |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in result["runs"]:
         if "ms_per_frame" not in r:
             lines.append(f"| {'/'.join(f'{x:g}' for x in r['ratios'])} | failed: {r['error']} |"
-                         + " |" * 11)
+                         + " |" * 12)
             continue
         s = r["stage_ms"]
         vs_full = full["ms_per_frame"] / r["ms_per_frame"] if full else float("nan")
@@ -449,6 +471,7 @@ def table1(result: dict) -> str:
         lines.append(f"| {label} | {r['particles']} | {r['substeps']} | {r['ms_per_frame']:.1f} | "
                      f"{s['physics']:.1f} | {s['near_rigid']:.1f} | {s['yarn']:.1f} | "
                      f"{r['speedup']:.2f}x | {vs_full:.2f}x | {r['rms_error_mm']:.2f} | "
+                     f"{r['after_settle']['rms_error_mm']:.2f} | "
                      f"{r['max_error_mm']:.1f} | {r['penetration_pct']:.2f} | "
                      f"{r['wrinkle_corr']:.3f} |")
     return "\n".join(lines) + "\n"
@@ -541,7 +564,8 @@ def summary(result: dict) -> list:
             continue
         out.append(f"  {r['name']:<24} {r['ms_per_frame']:8.1f} ms/frame  x{r['speedup']:5.2f}  "
                    f"RMS {r['rms_error_mm']:6.2f} mm  max {r['max_error_mm']:6.1f} mm  "
-                   f"pen {r['penetration_pct']:5.2f} %  wrinkle r {r['wrinkle_corr']:.3f}"
+                   f"pen {r['penetration_pct']:5.2f} %  wrinkle r {r['wrinkle_corr']:.3f}  "
+                   f"(clip frames RMS {r['after_settle']['rms_error_mm']:.2f} mm)"
                    f"{'  (front)' if r.get('pareto') else ''}")
     fits = result["scaling_fit"]
     out.append("scaling slope (ms/frame vs loops): " + ", ".join(
