@@ -182,7 +182,7 @@ def test_accepted_scenes_round_trip_through_toml(data):
                 elif isinstance(v, float):
                     nv = data.draw(st.floats(0.0, max(4 * v, 1e-3), allow_subnormal=False))
                 else:
-                    nv = data.draw(st.lists(st.floats(0, 1), min_size=3, max_size=3))
+                    nv = data.draw(st.lists(st.floats(0, 1, allow_subnormal=False), min_size=3, max_size=3))
                 d.setdefault(sec, {})[f.name] = nv
     try:
         scene = scene_from_dict(d, "s.toml")
