@@ -15,3 +15,10 @@ def ti_cpu():
     import taichi as ti
     ti.init(arch=ti.cpu, default_fp=ti.f32, offline_cache=True)
     return ti
+
+try:    # property tests draw the same examples on every run: CI is deterministic
+    from hypothesis import settings
+    settings.register_profile("knitsim", derandomize=True)
+    settings.load_profile("knitsim")
+except ImportError:
+    pass
