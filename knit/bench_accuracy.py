@@ -488,10 +488,12 @@ def _plain_ticks(ax, x: bool = False):
     """Log axes labelled 20, 50, 100 instead of 2x10^1."""
     from matplotlib.ticker import FuncFormatter
     fmt = FuncFormatter(lambda v, _: f"{v:g}")
+    lead = lambda v: round(v / 10 ** math.floor(math.log10(v))) if v > 0 else 0
+    minor = FuncFormatter(lambda v, _: f"{v:g}" if lead(v) in (2, 5) else "")
     axes = (ax.yaxis, ax.xaxis) if x else (ax.yaxis,)
     for a in axes:
         a.set_major_formatter(fmt)
-        a.set_minor_formatter(fmt)
+        a.set_minor_formatter(minor)
 
 
 def plot_speed_accuracy(result: dict, path: Path) -> None:
