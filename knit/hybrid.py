@@ -154,6 +154,7 @@ class HybridLayers:
         m = self.sim.model
         labels = np.asarray(labels, np.int8)
         changed = np.concatenate([labels != self.labels] * 2)
+        to_physics = bool(np.any((self.labels == L.FLOATING) & (labels != L.FLOATING)))
         self._set_order(labels)
         if recapture:
             capture_reference_lengths(m.x, m.particle_count, m.adj_offset, m.adj_other,
@@ -162,7 +163,8 @@ class HybridLayers:
             drift = self.x_drift.to_numpy()
             drift[:len(changed)][changed] = 0.0
             self.x_drift.from_numpy(drift)
-        m.a_source = None
+        if to_physics:                  # their a(t) is stale: recompute it
+            m.a_source = None
 
     # ---- dynamic data
     def dynamic_data(self):

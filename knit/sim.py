@@ -7,7 +7,9 @@
 
 The first `settle_frames` frames blend the pose from the rest pose (where the
 garment was built) into the clip, so the garment starts on the body without
-interpenetration and follows from there.
+interpenetration and follows from there. They run in full physics: the hybrid
+layers take over after them, the floating layer keeping the settled shape
+(with the rest shape it would hang 2 cm above the sagged fabric around it).
 """
 from __future__ import annotations
 
@@ -217,7 +219,10 @@ class KnitSim:
             self.clip_t += self.frame_dt
         self.pose, self.root = self.pose_at(self.frame, self.clip_t)
         self.proxy.begin_frame(*self.proxy_state())
-        hybrid = self.layers is not None and self.layers.active
+        # the garment settles onto the body in full physics; the layers take over
+        # after the settle frames, the floating layer keeping the settled shape
+        settle = self.scene.simulation.settle_frames
+        hybrid = self.layers is not None and self.layers.active and self.frame > settle
         g = self.guard
         t_phys = t_rigid = t_guard = 0.0
         rolled_back = False
@@ -226,7 +231,7 @@ class KnitSim:
         t_guard += time.perf_counter() - t1
         while True:
             ta = time.perf_counter()
-            self.substep_all()
+            self.substep_all(hybrid)
             ti.sync()
             tb = time.perf_counter()
             if hybrid:
@@ -260,6 +265,9 @@ class KnitSim:
         if hybrid:
             self.layers.after_frame()
             ti.sync()
+        elif self.layers is not None and self.layers.active and self.frame == settle:
+            self.layers.x_drift.fill(0.0)
+            self.layers.set_labels(self.layers.labels)        # references: the settled shape
         t5 = time.perf_counter()
         self.times.pose += (t1 - t0) * 1e3
         self.times.physics += t_phys * 1e3
@@ -272,7 +280,7 @@ class KnitSim:
         self.substeps = int(substeps)
         self.dt = self.frame_dt / self.substeps
 
-    def substep_all(self):
+    def substep_all(self, hybrid: bool | None = None):
         """All substeps of one frame, UNROLL per launch."""
         m, p, mat, sim = self.model, self.proxy, self.scene.material, self.scene.simulation
         if m.a_source != (self.gravity, mat.damping):
@@ -281,7 +289,9 @@ class KnitSim:
         select_contacts(m.x, m.v, m.particle_count, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb,
                         p.move_r, p.move_t, p.n, sim.collision_margin, self.frame_dt,
                         self.plane0, self.plane1, self.plane_v)
-        if self.layers is not None and self.layers.active:
+        if hybrid is None:
+            hybrid = self.layers is not None and self.layers.active
+        if hybrid:
             self._hybrid_substeps(decay)
             return
         s = 0

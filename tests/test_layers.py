@@ -143,7 +143,7 @@ hyb = KnitSim(scene, ratios=(0.5, 0.0, 0.5))
 assert not full.layers.active and hyb.layers.active      # the plain kernel vs the hybrid one
 c = hyb.layers.counts()
 assert c["tight"] > 0 and c["loose"] > 0 and c["floating"] == 0
-for _ in range(8):
+for _ in range(28):          # the settle frames (full physics in both), then 8 hybrid ones
     full.step()
     hyb.step()
 a, b = full.model.positions(), hyb.model.positions()
@@ -205,6 +205,8 @@ def test_near_rigid_keeps_edge_lengths_exactly_under_a_rigid_body_motion(ti_cpu)
     that is the collision's, not the solve's."""
     sim = make_sim(ti_cpu, (0.0, 1.0, 0.0), clip=rigid_clip(), simulation={"collision_margin": 0.0})
     assert sim.layers.counts()["floating"] == sim.vertex_count
+    for _ in range(sim.scene.simulation.settle_frames):   # settles in full physics
+        sim.step()
     x0 = sim.model.positions().astype(np.float64)
     for _ in range(35):
         sim.step()
