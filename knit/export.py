@@ -29,8 +29,8 @@ def output_kind(path: Path) -> str:
     raise OutputError(f"{path}: unknown output format '{s}' (use .mp4, .gif or a folder for png)")
 
 
-def check_output(path: Path, create_parent: bool = False) -> None:
-    """Fail early (before any simulation) on a path we could not write."""
+def _check_parent(path: Path, create_parent: bool) -> None:
+    """The folder `path` goes into exists (or is created), is a folder, is writable."""
     parent = path.parent if path.parent != Path("") else Path(".")
     if not parent.exists():
         if create_parent:
@@ -41,6 +41,11 @@ def check_output(path: Path, create_parent: bool = False) -> None:
         raise OutputError(f"{path}: {parent} is not a folder")
     if not os.access(parent, os.W_OK):
         raise OutputError(f"{path}: no permission to write in {parent}")
+
+
+def check_output(path: Path, create_parent: bool = False) -> None:
+    """Fail early (before any simulation) on a path we could not write."""
+    _check_parent(path, create_parent)
     if path.resolve() in (Path.cwd().resolve(), Path.cwd().resolve().parent) or path.name in ("", ".", ".."):
         raise OutputError(f"{path}: name a file or a new folder, not the current folder")
     if path.is_dir():
@@ -56,16 +61,7 @@ def check_file_output(path: Path, create_parent: bool = False) -> None:
     """Fail early on a single file we could not write (a screenshot, a log);
     an existing file is replaced."""
     path = Path(path)
-    parent = path.parent if path.parent != Path("") else Path(".")
-    if not parent.exists():
-        if create_parent:
-            parent.mkdir(parents=True, exist_ok=True)
-        else:
-            raise OutputError(f"{path}: folder {parent} does not exist")
-    if not parent.is_dir():
-        raise OutputError(f"{path}: {parent} is not a folder")
-    if not os.access(parent, os.W_OK):
-        raise OutputError(f"{path}: no permission to write in {parent}")
+    _check_parent(path, create_parent)
     if path.is_dir():
         raise OutputError(f"{path}: is a folder, not a file")
 

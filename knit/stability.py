@@ -414,6 +414,19 @@ def cmd(args) -> int:
     return 0
 
 
+def merge_into_json(path: Path, **entries) -> dict:
+    """Set entries in the JSON object at path (its other keys kept; a missing or
+    unreadable file starts empty), written atomically; returns the object."""
+    try:
+        data = json.loads(path.read_text())
+        data = data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        data = {}
+    data.update(entries)
+    atomic_write(path, lambda p: p.write_text(json.dumps(data, indent=2)))
+    return data
+
+
 def run_failure_stage(out_dir: Path, *, quick: bool, progress: bool = True) -> dict:
     """knit.failure_maps on the preview garment, into stability.json (the rest
     of the file kept) and stability_failure.png."""
@@ -426,14 +439,7 @@ def run_failure_stage(out_dir: Path, *, quick: bool, progress: bool = True) -> d
               disable=not progress) as bar:
         near = fm.near_rigid_map(scene, speeds=speeds, progress=bar)
         coll = fm.collision_map(scene, speeds=speeds, progress=bar)
-    path = Path(out_dir) / "stability.json"
-    try:
-        data = json.loads(path.read_text())
-        data = data if isinstance(data, dict) else {}
-    except (OSError, ValueError):
-        data = {}
-    data["near_rigid"], data["collision"] = near, coll
-    atomic_write(path, lambda p: p.write_text(json.dumps(data, indent=2)))
+    data = merge_into_json(Path(out_dir) / "stability.json", near_rigid=near, collision=coll)
     fm.plot(near, coll, Path(out_dir) / "stability_failure.png")
     for speed, a, b in zip(speeds, near["without_promotion"]["dev_p99"],
                            near["with_promotion"]["dev_p99"]):
@@ -451,14 +457,7 @@ def run_soak_stage(scene, out_dir: Path, *, frames: int, seed: int = 0, progress
     "soak" (the rest of the file kept) and out_dir/stability_soak.png."""
     from knit.soak import plot_soak, run_soak
     soak = run_soak(scene, frames=frames, seed=seed, progress=progress, **kwargs)
-    path = Path(out_dir) / "stability.json"
-    try:
-        data = json.loads(path.read_text())
-        data = data if isinstance(data, dict) else {}
-    except (OSError, ValueError):
-        data = {}
-    data["soak"] = soak
-    atomic_write(path, lambda p: p.write_text(json.dumps(data, indent=2)))
+    merge_into_json(Path(out_dir) / "stability.json", soak=soak)
     atomic_write(Path(out_dir) / "stability_soak.png", lambda p: plot_soak(soak, p))
     return soak
 
