@@ -302,6 +302,27 @@ def test_consecutive_courses_interlock(text):
         assert min(abs(zl - zu) for zl, zu in z) > 0.9 * D * 0.5
 
 
+@pytest.mark.parametrize("cross, front", [("<<<<", (2, 3)), (">>>>", (0, 1))])
+def test_cable_cross_swaps_the_pairs_front_over_back(cross, front):
+    # 2/2 cross on a flat swatch, the cross in course 1 (course 0 would be the
+    # extrapolated hem): the front pair's crowns end above the back pair's
+    # feet and vice versa (the wale order swaps), and wherever a front-pair
+    # loop crosses a back-pair loop in plan view it lies in front (+z, the
+    # outer face) by at least a yarn diameter; left and right are mirrors
+    sw = swatch(GAUGE, 6, 3, closed=False)
+    pl, bp, pts, loop_id, ystart = rest_points(sw, parse_chart(f"pkkkkp\np{cross}p\npkkkkp"), samples=8)
+    w = GAUGE.wale_spacing
+    first = pl.yarn_loop_start[1]
+    curve = {s: pts[ystart[1]:ystart[2]][loop_id[ystart[1]:ystart[2]] == first + 1 + s] for s in range(4)}
+    crown = {s: curve[s][np.argmax(curve[s][:, 1]), 0] / w - 1 for s in range(4)}
+    back = tuple(s for s in range(4) if s not in front)
+    for f, b in zip(front, back):
+        assert abs(crown[f] - (b + 0.5)) < 0.05 and abs(crown[b] - (f + 0.5)) < 0.05, crown
+    gaps = [zf - zb for f in front for b in back for zf, zb in _crossings(curve[f], curve[b])]
+    assert len(gaps) >= 4
+    assert min(gaps) >= D, gaps
+
+
 def test_purl_mirrors_knit_across_the_thickness():
     s = LoopShape()
     k = template(stitch_context(plain_chart(), 0, 0, 10), s)
