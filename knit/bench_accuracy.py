@@ -511,6 +511,7 @@ def plot_speed_accuracy(result: dict, path: Path) -> None:
     if len(front) > 1:
         ax.step([r["rms_error_mm"] for r in front], [r["ms_per_frame"] for r in front],
                 where="post", color="tab:red", lw=1.2, label="Pareto front", zorder=2)
+    _mark_budget_picks(ax, result.get("budget", []))
     ax.set_yscale("log")
     _plain_ticks(ax)
     ax.set_xlabel("RMS error of the material points against the reference, mm")
@@ -523,6 +524,20 @@ def plot_speed_accuracy(result: dict, path: Path) -> None:
     fig.tight_layout()
     atomic_write(path, lambda p: fig.savefig(p))
     plt.close(fig)
+
+
+def _mark_budget_picks(ax, picks: list) -> None:
+    """The frame-budget controller's pick (knit.budget) for a few budgets: each
+    budget a dotted line, its pick ringed on the point it chose."""
+    for i, b in enumerate(picks):
+        ax.axhline(b["budget_ms"], color="tab:green", lw=0.8, ls=":", zorder=1,
+                   label="--budget-ms B (dotted) and its pick (ringed)" if i == 0 else None)
+        ax.annotate(f"B={b['budget_ms']:g}" + ("" if b["within_budget"] else " (none within)"),
+                    (1.0, b["budget_ms"]), xycoords=("axes fraction", "data"),
+                    xytext=(-3, 2), textcoords="offset points", ha="right", fontsize=7,
+                    color="tab:green")
+        ax.scatter(b["rms_error_mm"], b["predicted_ms"], s=150, facecolors="none",
+                   edgecolors="tab:green", linewidths=1.4, zorder=4)
 
 
 def plot_scaling(result: dict, path: Path) -> None:

@@ -90,6 +90,14 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _budget_ms(text: str) -> float:
+    from knit.budget import parse_budget_ms
+    try:
+        return parse_budget_ms(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _ratios(text: str) -> tuple[float, float, float]:
     """--ratios T,F,L: three non-negative shares summing to 1 (within 1e-6)."""
     from knit.config import ratios_problem
@@ -132,6 +140,15 @@ def make_parser() -> argparse.ArgumentParser:
         sp.add_argument("--yarn-budget", type=_positive_int, default=600_000,
                         help="triangles of yarn tube per frame (level of detail)")
 
+    def budgeted(sp):
+        sp.add_argument("--budget-ms", type=_budget_ms, metavar="B",
+                        help="simulation ms per frame to meet: the layer proportions (and "
+                             "remeshing) are chosen from the measured speed-accuracy front "
+                             "for the least error within B, and adapted as frames get dearer")
+        sp.add_argument("--front", metavar="FILE",
+                        help="with --budget-ms: the front to choose from (a bench --suite "
+                             "accuracy bench.json; default: the last one measured, cached)")
+
     def video(sp, default_out):
         sp.add_argument("--frames", type=_positive_int, default=None,
                         help="frames to simulate (export: 90; window: until closed)")
@@ -145,6 +162,7 @@ def make_parser() -> argparse.ArgumentParser:
     knit(d)
     look(d)
     video(d, "out/demo.mp4")
+    budgeted(d)
     d.add_argument("--max-frames", dest="frames", type=_positive_int,
                    help="window: quit after N frames (the same as --frames)")
     d.add_argument("--headless", action="store_true", help="export a video even with a display")
@@ -157,6 +175,7 @@ def make_parser() -> argparse.ArgumentParser:
     knit(e)
     look(e)
     video(e, "out/export.mp4")
+    budgeted(e)
     m = sub.add_parser("mesh", help="export the yarn, garment surface or body mesh of a frame")
     common(m)
     layered(m)
@@ -229,6 +248,8 @@ def _load(args):
     clip = load_clip(args.motion or scene.motion)
     if getattr(args, "pattern", None):
         scene.pattern = args.pattern
+    if getattr(args, "budget_ms", None) and getattr(args, "ratios", None):
+        raise UsageError("--budget-ms: it chooses the layer proportions; leave out --ratios")
     if getattr(args, "ratios", None):
         scene.layers.ratios = list(args.ratios)
     if hasattr(args, "pattern"):
@@ -265,11 +286,15 @@ def cmd_export(args, default_out: str) -> int:
     if args.fps:
         scene.simulation.fps = args.fps       # one video frame is one simulated frame
     fps = scene.simulation.fps
-    init_taichi(args.arch)
+    front = _front_file(args)
+    arch = init_taichi(args.arch)
     from tqdm import tqdm
     from knit.session import Session
+    front = _budget_front(args, front, scene, arch.name)
     session = Session(scene, clip, size=size, show_window=False, substeps=args.substeps,
                       view=args.view, chart=args.chart, yarn_budget=args.yarn_budget)
+    if front is not None:
+        session.start_budget(front, args.budget_ms, log=tqdm.write)
     t0 = time.perf_counter()
     try:
         with FrameWriter(out, fps, size) as writer:
@@ -285,7 +310,37 @@ def cmd_export(args, default_out: str) -> int:
     print(f"simulation: {t['physics']:.1f} ms/frame physics ({session.sim.substeps} substeps, "
           f"{session.sim.particle_count} particles), {session.render_ms():.1f} ms/frame render, "
           f"{writer.count / wall:.1f} frames/s overall")
+    if session.budget is not None:
+        print(session.budget.summary())
     return 0
+
+
+def _front_file(args):
+    """--front, read and checked before any simulation (a bad one exits 2)."""
+    if not getattr(args, "budget_ms", None):
+        if getattr(args, "front", None):
+            raise UsageError("--front: applies with --budget-ms only")
+        return None
+    if not args.front:
+        return None
+    from knit.budget import FrontError, load_front
+    try:
+        return load_front(args.front)
+    except FrontError as e:
+        raise UsageError(f"--front: {e}") from None
+
+
+def _budget_front(args, front, scene, arch: str):
+    """With --budget-ms: the front (--front, the cached one, or a quick one
+    measured now), and the ratios the simulation is built with."""
+    if not getattr(args, "budget_ms", None):
+        return None
+    from knit import budget
+    if front is None:
+        front = budget.resolve_front(None, arch, log=lambda m: print(m, file=sys.stderr),
+                                     measure=lambda: budget.measure_quick_front(arch))
+    scene.layers.ratios = list(budget.build_ratios(front.candidates, scene.layers.ratios))
+    return front
 
 
 def cmd_demo(args) -> int:
@@ -305,10 +360,14 @@ def cmd_demo(args) -> int:
             if path.suffix.lower() != suffix:
                 raise UsageError(f"{flag}: {path}: must be a {suffix} file")
             check_file_output(path, create_parent=(path.parent == Path("out")))
-    init_taichi(args.arch)
+    front = _front_file(args)
+    arch = init_taichi(args.arch)
     from knit.session import Session
+    front = _budget_front(args, front, scene, arch.name)
     session = Session(scene, clip, size=size, show_window=True, substeps=args.substeps,
                       view=args.view, chart=args.chart, yarn_budget=args.yarn_budget)
+    if front is not None:
+        session.start_budget(front, args.budget_ms)
     try:
         session.run_window(max_frames=args.frames, screenshot=args.screenshot,
                            log_json=args.log_json)
@@ -418,10 +477,18 @@ def cmd_bench(args) -> int:
 
 def _bench_accuracy(args, scene, clip, out: Path, arch: str) -> int:
     from knit import bench_accuracy
+    from knit import budget
     result = bench_accuracy.run(scene, clip, quick=args.quick, arch=arch)
+    front = budget.front_from_bench(result)          # saved for demo/export --budget-ms
+    result["budget"] = budget.bench_picks(front)
     written = bench_accuracy.write_outputs(result, out)
     for line in bench_accuracy.summary(result):
         print(line)
+    saved = budget.save_front(front, budget.cached_front_path(arch))
+    print("budget picks: " + "; ".join(f"{b['budget_ms']:g} ms -> {b['name']}"
+                                         + ("" if b["within_budget"] else " (over)")
+                                         for b in result["budget"]))
+    print(f"front for --budget-ms: {saved or 'not saved (cache not writable)'}")
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 

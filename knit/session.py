@@ -41,6 +41,8 @@ class Session:
         self._render_ms = 0.0
         self._rendered = 0
         self._layers_drawn = None      # the layers' version the layers view's colours show
+        self.budget = None             # knit.budget.FrameBudget under --budget-ms
+        self.budget_note = ""          # why the budget stopped, for the panel
 
     def _yarn(self, chart=None):
         """YarnGeometry for a chart (default: the scene's), with the body and
@@ -76,7 +78,27 @@ class Session:
         self.chart_name = pattern or self.scene.pattern
 
     def advance(self):
+        t0 = time.perf_counter()
         self.sim.step()
+        if self.budget is not None:           # the controller sees the whole step
+            self.budget.after_step((time.perf_counter() - t0) * 1e3)
+
+    def start_budget(self, front, budget_ms: float, log=print):
+        """--budget-ms: the frame-budget controller picks the layer proportions
+        from `front` (knit.budget) now and adapts them in `advance`."""
+        from knit.budget import FrameBudget
+        self.budget = FrameBudget(self.sim, front, budget_ms, log=log)
+
+    def stop_budget(self, why: str):
+        """The user set the proportions by hand: the controller lets go."""
+        if self.budget is not None:
+            self.budget, self.budget_note = None, f"budget off: {why}"
+
+    def budget_lines(self) -> list:
+        """The panel's readout of the controller (none without --budget-ms)."""
+        if self.budget is not None:
+            return self.budget.panel_lines()
+        return [self.budget_note] if self.budget_note else []
 
     def _layer_colors(self):
         """The layers view: recolour the garment when the layers were re-divided."""

@@ -101,6 +101,29 @@ def test_table1_lists_every_ratio(quick):
         assert "/".join(f"{x:g}" for x in r["ratios"]) in text
 
 
+def test_budget_picks_and_the_saved_front(quick):
+    """bench.json's "budget": each the least-error run within its budget (the
+    cheapest where none is), checked by brute force; the front saved for
+    --budget-ms holds every run but the reference."""
+    from knit.budget import load_front
+    folder, d, stdout = quick
+    runs = [r for r in d["runs"] if "ms_per_frame" in r and r["name"] != "reference"]
+    assert len(d["budget"]) >= 3 and not d["budget"][0]["within_budget"]
+    for b in d["budget"]:
+        fit = [r for r in runs if r["ms_per_frame"] <= b["budget_ms"]]
+        want = (min(fit, key=lambda r: (r["rms_error_mm"], r["ms_per_frame"])) if fit
+                else min(runs, key=lambda r: r["ms_per_frame"]))
+        assert (b["name"], b["within_budget"]) == (want["name"], bool(fit))
+        assert b["predicted_ms"] == pytest.approx(want["ms_per_frame"])
+    saved = list((folder.parent / "cache").glob("front-*.json"))
+    assert len(saved) == 1 and str(saved[0]) in stdout
+    front = load_front(saved[0])
+    assert {c.name for c in front.candidates} == {r["name"] for r in runs}
+    for c in front.candidates:
+        r = next(r for r in runs if r["name"] == c.name)
+        assert c.cost == pytest.approx(r["ms_per_frame"] / d["reference"]["ms_per_frame"])
+
+
 def test_measures_by_closed_form():
     assert pearson([1, 2, 3], [2, 4, 6]) == pytest.approx(1.0)
     assert pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
