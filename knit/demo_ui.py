@@ -248,6 +248,27 @@ def critically_damped(x, v, target, omega: float, dt: float):
     return target + (c1 + c2 * dt) * e, (v - omega * c2 * dt) * e
 
 
+MAX_JOINT_SPEED = 4.0     # rad/s: the fastest a dragged joint turns (a quarter turn in 0.4 s)
+
+
+def follow(x, v, target, omega: float, dt: float, max_rate: float = MAX_JOINT_SPEED):
+    """`critically_damped`, slew-limited: each joint's angles (the last axis,
+    3 Euler angles) move at most max_rate * dt rad per step, and its angular
+    velocity is clipped to max_rate rad/s. A mouse flung across the window
+    asks for a 2.6 rad turn within a frame or two; followed unlimited, a
+    wrist then sweeps at over 20 m/s, faster than any knit fabric keeps up
+    with (the soak's bound is 20 m/s). Returns (x, v) after dt s."""
+    x = np.asarray(x, np.float64)
+    x1, v1 = critically_damped(x, np.asarray(v, np.float64), target, omega, dt)
+    step = x1 - x
+    norm = np.linalg.norm(step, axis=-1, keepdims=True)
+    limit = max_rate * dt
+    x1 = x + step * np.minimum(1.0, limit / np.maximum(norm, 1e-300))
+    speed = np.linalg.norm(v1, axis=-1, keepdims=True)
+    v1 = v1 * np.minimum(1.0, max_rate / np.maximum(speed, 1e-300))
+    return x1, v1
+
+
 # ============================================================= drag-to-pose
 
 TORSO = (Bone.PELVIS, Bone.SPINE, Bone.CHEST)
@@ -333,7 +354,7 @@ class PoseDrag:
         if self.grab is not None:
             omega[list(self.grab.joints)] = self.follow
         for j in range(BONE_COUNT):
-            self.offset[j], self.velocity[j] = critically_damped(
+            self.offset[j], self.velocity[j] = follow(
                 self.offset[j], self.velocity[j], self.target[j], float(omega[j, 0]), dt)
         return self.offset
 

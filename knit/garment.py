@@ -442,6 +442,7 @@ class GarmentBuilder:
                 k = min(max(int(np.searchsorted(taus, tau)), 1), len(taus) - 1)
                 f = (tau - taus[k - 1]) / (taus[k] - taus[k - 1])
                 P = (1 - f) * surf[k - 1] + f * surf[k]
+                P = smooth_ring(P, upper_body, (1 - tau) * clear0 + tau * clear1)
                 n = max(len(neck3), int(round(polygon_perimeter(P) / self.w)))
                 pts, t = resample_closed_param(P, grid / 4.0, n)
             ids = self.add_points(pts, Piece.YOKE, r)
@@ -470,6 +471,13 @@ class GarmentBuilder:
             target = nbr_sum / np.maximum(deg, 1)[:, None]
             V[move] = 0.5 * V[move] + 0.5 * target[move]
             V[move] = _push_out(V[move], *self._proxy(), self.offset_bust * 0.5)
+        # The push out converges on creases (the shoulder tops): even the
+        # loops of each inner ring out again along the ring, as a knitter's
+        # loops share a course evenly.
+        for r, ids in enumerate(self.rings):
+            if self.ring_piece[r] == Piece.YOKE and move[ids].all():
+                for _ in range(4):
+                    V[ids] = _push_out(respace_ring(V[ids]), *self._proxy(), self.offset_bust * 0.5)
         self.pos = list(V)
 
     def _proxy(self):
@@ -542,6 +550,32 @@ def resample_closed_param(P: np.ndarray, param: np.ndarray, n: int):
     pe = np.concatenate([param, [1.0 + param[0]]])
     pts = np.stack([np.interp(t, arc, q[:, k]) for k in range(3)], axis=1)
     return pts, np.interp(t, arc, pe) % 1.0
+
+
+def respace_ring(P: np.ndarray) -> np.ndarray:
+    """A closed ring's points moved along it to even spacing by arc length,
+    P[0] kept, the order kept: (n,3) -> (n,3)."""
+    q = np.vstack([P, P[:1]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    t = np.linspace(0.0, arc[-1], len(P), endpoint=False)
+    return np.stack([np.interp(t, arc, q[:, k]) for k in range(3)], axis=1)
+
+
+def smooth_ring(P: np.ndarray, proxy, clearance: float, length: float = 0.03,
+                iters: int = 4) -> np.ndarray:
+    """Iron the zigzags out of a densely sampled closed ring (M,3): a moving
+    average over about `length` m of the ring, then out of the body to
+    `clearance`, `iters` times. The ray-wrapped yoke folds where rays graze a
+    shoulder; a fold left in a ring would count towards its girth (so its
+    loop count) and crowd its loops into the fold."""
+    seg = polygon_perimeter(P) / len(P)
+    half = max(1, int(round(0.5 * length / seg)))
+    w = np.ones(2 * half + 1) / (2 * half + 1)
+    for _ in range(iters):
+        ext = np.vstack([P[-half:], P, P[:half]])
+        P = np.stack([np.convolve(ext[:, k], w, mode="valid") for k in range(3)], axis=1)
+        P = _push_out(P, *proxy, clearance)
+    return P
 
 
 def _monotone(t: np.ndarray) -> np.ndarray:

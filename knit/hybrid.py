@@ -244,7 +244,7 @@ class HybridLayers:
         the clip (then cached); leaves the simulation reset."""
         sim = self.sim
         frames = self.calibration_frames()
-        key = L.calibration_key(sim.scene, sim.clip, frames, self.V, sim.substeps)
+        key = L.calibration_key(sim.scene, sim.clip, frames, self.V, sim.substeps, sim.rest_x)
         cached = L.load_calibration(key, self.V)
         if cached is None:
             from tqdm import tqdm

@@ -195,15 +195,21 @@ def cache_dir() -> Path:
     return Path(base) / "knitsim"
 
 
-def calibration_key(scene, clip, frames: int, vertex_count: int, substeps: int) -> str:
+def calibration_key(scene, clip, frames: int, vertex_count: int, substeps: int,
+                    rest_x: np.ndarray | None = None) -> str:
     """Hash of everything the calibration depends on: the scene (but not its
-    render or layer settings, which do not change the full-physics run),
-    the clip's keys, the frame count and the mesh size."""
+    render, layer or remesh settings, which do not change the full-physics
+    run on the uniform lattice),
+    the clip's keys, the frame count, the mesh size and, where given, the
+    rest particle positions (P,3) (so a change to the garment builder is a
+    new key)."""
     d = asdict(scene)
-    for k in ("render", "layers", "path", "name", "pattern"):
+    for k in ("render", "layers", "remesh", "path", "name", "pattern"):
         d.pop(k, None)
     payload = {"v": CACHE_VERSION, "scene": d, "frames": frames, "V": vertex_count,
                "substeps": substeps,
+               "rest": (None if rest_x is None else hashlib.sha256(
+                   np.ascontiguousarray(np.round(np.asarray(rest_x, np.float64), 7)).tobytes()).hexdigest()),
                "clip": [clip.duration, np.round(clip.times, 9).tolist(),
                         np.round(clip.poses, 9).tolist(), np.round(clip.roots, 9).tolist()]}
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:20]

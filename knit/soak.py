@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from knit.avatar import BONE_COUNT, JOINT_LIMITS
-from knit.demo_ui import critically_damped, driven_joints, rss_mb
+from knit.demo_ui import MAX_JOINT_SPEED, driven_joints, follow, rss_mb
 
 MAX_SPEED = 20.0          # m/s; a posed wrist peaks near 9 m/s (2.6 rad x 12/s / e x 0.75 m)
 MAX_STRETCH = 10.0        # l / rest of the worst spring: the runtime guard's blow-up limit
@@ -64,7 +64,8 @@ class MousePoser:
     three random poses within JOINT_LIMITS, smoothstep between waypoints
     (HOLD_LEG s each); then it lets go, and an idle gap follows. The offset
     chases its target on critically damped springs, FOLLOW 1/s while held and
-    EASE 1/s back to zero after the release: knit.demo_ui.PoseDrag's easing
+    EASE 1/s back to zero after the release, no joint turning faster than
+    demo_ui.MAX_JOINT_SPEED: knit.demo_ui.PoseDrag's easing (demo_ui.follow)
     and its target rule (offset at the press + wanted angle - pose at the press).
     """
 
@@ -115,7 +116,7 @@ class MousePoser:
             else:                                     # released: ease back to the clip
                 self.idle_until = self.t + self.rng.uniform(*self.IDLE)
         for rows, omega in ((held, self.FOLLOW), (~held, self.EASE)):
-            self.offset[rows], self.velocity[rows] = critically_damped(
+            self.offset[rows], self.velocity[rows] = follow(
                 self.offset[rows], self.velocity[rows], self.target[rows], omega, dt)
         return self.offset
 
@@ -333,6 +334,7 @@ def _record(scene, sim, poser, rec, failures, *, seed, size, warmup, render_fram
                            "between waypoints, critically damped following, released and eased "
                            "back to the clip; idle gaps between drags",
                    "follow_per_s": MousePoser.FOLLOW, "ease_per_s": MousePoser.EASE,
+                   "max_joint_speed_rad_s": MAX_JOINT_SPEED,
                    "leg_s": list(MousePoser.HOLD_LEG), "idle_s": list(MousePoser.IDLE)},
         "bounds": dict(SOAK_BOUNDS),
         "on_failure": "frame recorded as failed, garment reset (the demo's r), soak goes on",

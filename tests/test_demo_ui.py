@@ -6,7 +6,7 @@ import pytest
 
 from knit.avatar import (BONE_COUNT, JOINT_LIMITS, Avatar, Bone, clamp_pose, euler_xyz,
                          round_cone_sdf)
-from knit.demo_ui import (OrbitCamera, PoseDrag, critically_damped, cursor_ray, driven_joints,
+from knit.demo_ui import (MAX_JOINT_SPEED, OrbitCamera, PoseDrag, critically_damped, follow, cursor_ray, driven_joints,
                           euler_from_matrix, pick_primitive, ray_round_cones, round_cone_mesh)
 
 
@@ -238,6 +238,25 @@ def test_release_eases_back_to_zero_without_overshoot():
     assert prev < 1e-2                                          # 3 s at ease = 4/s: e^-12 (1+12)
     settle(drag, 3.0)
     assert np.abs(drag.offset).max() < 1e-6
+
+
+def test_follow_caps_the_joint_speed_and_still_arrives():
+    # a flung mouse asks for a 2.6 rad turn at once: the joint turns at the cap, no faster
+    dt, x, v, target = 1 / 30, np.zeros(3), np.zeros(3), np.array([2.6, 0.0, 0.0])
+    path = [x]
+    for _ in range(120):
+        x, v = follow(x, v, target, 12.0, dt)
+        path.append(x)
+        assert np.linalg.norm(v) <= MAX_JOINT_SPEED * (1 + 1e-12)
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps.max() <= MAX_JOINT_SPEED * dt * (1 + 1e-12)
+    assert steps.max() == pytest.approx(MAX_JOINT_SPEED * dt)     # the cap binds ...
+    assert np.abs(x - target).max() < 1e-6                          # ... and it gets there
+    # slow enough, it is the critically damped spring unchanged
+    x1, v1 = follow(np.zeros(3), np.zeros(3), np.array([0.01, 0, 0]), 4.0, dt)
+    x2, v2 = critically_damped(np.zeros(3), np.zeros(3), np.array([0.01, 0, 0]), 4.0, dt)
+    np.testing.assert_array_equal(x1, x2)
+    np.testing.assert_array_equal(v1, v2)
 
 
 def test_critically_damped_step_is_exact_for_any_dt():
