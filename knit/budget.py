@@ -17,7 +17,9 @@ The pick (`pick`)
 Online (`BudgetController`): predicted ms of candidate c = s * k[c]
     k[c]  c's relative cost: the front's until c has run here, then learned
           on its first frames of each visit as measured ms / s (s held over
-          from the candidate before: the load cannot have changed in a switch)
+          from the candidate before: the load cannot have changed in a switch),
+          within a factor `trust` of the front's; a bigger surprise is taken
+          to be the scene's or the machine's, and moves s instead
     s     ms per unit of relative cost on this scene, pose and machine load
           now: the running candidate's rolling-median ms / its k (at a move
           down, the median of the last few frames: a sudden rise). Before any
@@ -324,6 +326,8 @@ class Tuning:
     warmup: int = 2          # frames after a switch left out (re-division, first compile)
     min_samples: int = 5     # measured frames before the median is used
     learn: int = 30          # measured frames a visit learns its candidate's k from
+    trust: float = 1.25      # a candidate's k may leave the front's by this factor; a
+                             # bigger surprise is the scene or the machine: it goes to s
     recent: int = 5          # frames of the level "now" that rescale s at a move down
                              # (the window's median lags a sudden change by half its length)
     jump: float = 0.08       # ... when it differs from the window's median by more than this
@@ -375,6 +379,7 @@ class BudgetController:
         self.recent = deque(maxlen=self.t.recent)
         self.learned = []                  # this visit's samples while it learns k
         self.learning = self.s_measured    # first candidate ever: k from the front
+        self.s_held = self.s               # the scale when the visit began
 
     def restart(self):
         """The simulation was reset: measure afresh (k and s are kept)."""
@@ -397,9 +402,12 @@ class BudgetController:
             return None
         m = statistics.median(self.window)
         self.last_ms = m
-        if self.learning:                  # s held from the candidate before
+        if self.learning:                  # against the scale of the candidate before
             self.learned.append(float(ms))
-            self.k[key] = statistics.median(self.learned) / self.s
+            r = statistics.median(self.learned) / (self.s_held * self.k_front[key])
+            own = min(max(r, 1.0 / self.t.trust), self.t.trust)
+            self.k[key] = self.k_front[key] * own
+            self.s = self.s_held * r / own
             if len(self.learned) >= self.t.learn:
                 self.learning = False
                 self.measured.add(key)
@@ -426,6 +434,7 @@ class BudgetController:
             self.k[c] /= g
         self.s *= g
         self.s_hist = deque((x * g for x in self.s_hist), maxlen=self.t.up_horizon)
+        self.s_held *= g
 
     def settled(self):
         """The settle frames are over: the pick with the measured scale (no dwell)."""
@@ -435,12 +444,16 @@ class BudgetController:
 
     def _decide(self, m: float):
         t, b = self.t, self.budget_ms
-        if m > b * (1 + t.over) and self.frames >= t.dwell_down:
-            # the scale at the level of the last few frames: the next candidate's
-            # cost is learned against it, and a lagging one would overrate it
-            jump = statistics.median(self.recent) / m
-            if abs(math.log(jump)) > t.jump:
+        now = statistics.median(self.recent)
+        if m > b * (1 + t.over) and now > b and self.frames >= t.dwell_down:
+            # (the last few frames over budget too: not a burst of slow frames
+            # that is over.) After a sudden rise, the scale at the level of the
+            # last few frames: the next candidate's cost is learned against it,
+            # and the lagging median would overrate it
+            jump = now / m
+            if jump > 1 + t.jump:
                 self.s *= jump
+                self.s_held *= jump
             # cheaper by the relative costs (the level m may be a noisy peak)
             k_now = self.k[self.current.key]
             cheaper = [c for c in self.candidates if self.k[c.key] < k_now]

@@ -221,6 +221,19 @@ def test_a_periodic_gait_with_noise_does_not_make_it_chatter():
     assert np.mean([ms for f, ms in trace if f > 300]) <= 60.0
 
 
+def test_settle_frames_that_flatter_the_clip_send_it_down_not_up():
+    # the clip's frames cost 2.5x what the settle frames promised (a loaded
+    # machine, a dearer pose): a surprise that big is the scale's, not the
+    # candidate's, so it goes straight down to the cheapest (85 ms, still over)
+    # instead of taking every other candidate for cheaper in turn
+    sim = FakeSim(true_costs(), lambda f: 1.0 if f <= 20 else 2.5)
+    fb, trace, logs = run_loop(sim, 60.0, 300)
+    costs = chosen_costs(fb)
+    assert costs == sorted(costs, reverse=True)                  # only ever down
+    assert fb.current.name == "floating only 0/1/0" and fb.controller.switches <= 3
+    assert sum("warning" in m for m in logs) == 1
+
+
 def test_below_the_cheapest_it_runs_the_cheapest_with_a_warning():
     sim = FakeSim(true_costs(), lambda f: 1.0)
     fb, _, logs = run_loop(sim, 5.0, 60)
