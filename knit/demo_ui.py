@@ -720,7 +720,7 @@ class LiveDemo:
         before = t.pose + t.physics
         if not self.paused:
             self.sim.pose_offset[:] = self.drag.update(self.sim.frame_dt)
-            self.sim.step()
+            self.session.advance()                 # the step, and --budget-ms's controller
         sim_ms = t.pose + t.physics - before
         t0 = time.perf_counter()
         self.camera.apply(self.r.camera)
@@ -840,6 +840,10 @@ class LiveDemo:
             if self.painter.note:
                 w.text(self.painter.note)
             w.text("layers: tight / floating / loose")
+            for line in self.session.budget_lines():
+                w.text(line)
+            if self.session.budget is not None and "ratios" not in self._pending:
+                self.ratios = list(sim.layers.ratios)        # the sliders show its choice
             if not hasattr(sim, "set_ratios"):
                 w.text("(layers not in this build)")
             for i, name in enumerate(("tight", "floating", "loose")):
@@ -910,6 +914,7 @@ class LiveDemo:
         self._pending.clear()
 
     def apply_ratios(self):
+        self.session.stop_budget("proportions set by hand")
         total = sum(self.ratios)
         self.ratios = [v / total for v in self.ratios] if total > 0 else list(PRESETS["1"])
         if hasattr(self.sim, "set_ratios"):
