@@ -13,7 +13,7 @@ demo: setup
 	$(PY) main.py demo
 
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
 bench: setup
 	$(PY) main.py bench --suite core --out out/bench

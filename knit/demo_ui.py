@@ -374,6 +374,9 @@ def rss_mb() -> float:
         return float("nan")
 
 
+LOG_EVERY = 30              # frames between the --log-json file's (atomic) rewrites
+
+
 class FrameLog:
     """The `--log-json` record: {"frames": [{"frame", "sim_ms", "render_ms",
     "fps", "pose", "layers", "rss_mb"}]}; pose is the 15x3 joint angles (rad)
@@ -708,6 +711,8 @@ class LiveDemo:
                 self.fps = inst if self.frames <= 1 else 0.9 * self.fps + 0.1 * inst
                 self.log.add(self.frames, sim_ms, render_ms, inst, self.sim.pose,
                              layer_counts(self.sim))
+                if self.log_json is not None and self.frames % LOG_EVERY == 0:
+                    self.log.write(self.log_json)     # as it goes: a run can be watched
         finally:
             self.stop_recording()
             if self.log_json is not None:

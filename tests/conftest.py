@@ -22,3 +22,28 @@ try:    # property tests draw the same examples on every run: CI is deterministi
     settings.load_profile("knitsim")
 except ImportError:
     pass
+
+
+COARSE_SCENE = """# the preview sweater at 1.5x its gauge (about 1,400 loops): for tests whose
+# claim does not depend on the lattice's resolution
+name = "coarse"
+motion = "walk"
+
+[gauge]
+wale_spacing = 0.030
+course_spacing = 0.0228
+thickness = 0.006
+yarn_diameter = 0.004
+
+[render]
+width = 480
+height = 270
+"""
+
+
+@pytest.fixture(scope="session")
+def coarse_scene(tmp_path_factory):
+    """Path of a scene file: the preview sweater knit 1.5x coarser."""
+    path = tmp_path_factory.mktemp("scenes") / "coarse.toml"
+    path.write_text(COARSE_SCENE)
+    return path

@@ -152,7 +152,7 @@ print("EXACT", int(np.array_equal(a, b)), int(np.array_equal(full.model.velociti
 """
 
 
-def test_hybrid_without_floating_layer_equals_full_physics_exactly(tmp_path):
+def test_hybrid_without_floating_layer_equals_full_physics_exactly(tmp_path, coarse_scene):
     """Bit for bit, with LLVM's fast-math off: with it on (the default) the two
     kernels' sums may be reassociated differently and agree to rounding only."""
     import os
@@ -160,7 +160,7 @@ def test_hybrid_without_floating_layer_equals_full_physics_exactly(tmp_path):
     import sys
     env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", PYTHONPATH=str(ROOT),
                KNITSIM_CACHE=str(tmp_path), KNITSIM_PROGRESS="0")
-    r = subprocess.run([sys.executable, "-c", EXACT_SCRIPT, str(PREVIEW)], capture_output=True,
+    r = subprocess.run([sys.executable, "-c", EXACT_SCRIPT, str(coarse_scene)], capture_output=True,
                        text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     line = [x for x in r.stdout.splitlines() if x.startswith("EXACT")][0].split()
@@ -203,7 +203,8 @@ def test_near_rigid_keeps_edge_lengths_exactly_under_a_rigid_body_motion(ti_cpu)
     is 0 here: the rest garment touches the body in places, and a 1 mm margin
     would push those particles out in the first frame, a (tiny) deformation
     that is the collision's, not the solve's."""
-    sim = make_sim(ti_cpu, (0.0, 1.0, 0.0), clip=rigid_clip(), simulation={"collision_margin": 0.0})
+    sim = make_sim(ti_cpu, (0.0, 1.0, 0.0), clip=rigid_clip(), simulation={"collision_margin": 0.0},
+                   calibration_frames=20)
     assert sim.layers.counts()["floating"] == sim.vertex_count
     for _ in range(sim.scene.simulation.settle_frames):   # settles in full physics
         sim.step()
@@ -226,7 +227,7 @@ def test_near_rigid_under_the_arm_raise_and_seams(ti_cpu):
     and where the layers meet the solve moves a floating particle less than
     1 mm from where the body's motion put it (the physical neighbours saw
     that position during the substeps): no seam jumps."""
-    sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip="arm_raise")
+    sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip="arm_raise", calibration_frames=60)
     h, m = sim.layers, sim.model
     ij = m.host.spring_ij
     worst_jump, devs = 0.0, []
@@ -279,8 +280,10 @@ def test_self_collision_keeps_the_loose_layers_folds_apart(ti_cpu):
     come closer than half the repulsion distance; with it, none do, fewer
     come within the full distance, and the penalty's stiffness raises the
     substeps (it enters the stability bound)."""
-    on = make_sim(ti_cpu, (0.0, 0.0, 1.0), clip=arms_down_clip(), self_collision=True)
-    off = make_sim(ti_cpu, (0.0, 0.0, 1.0), clip=arms_down_clip(), self_collision=False)
+    on = make_sim(ti_cpu, (0.0, 0.0, 1.0), clip=arms_down_clip(), self_collision=True,
+                  calibration_frames=70)
+    off = make_sim(ti_cpu, (0.0, 0.0, 1.0), clip=arms_down_clip(), self_collision=False,
+                   calibration_frames=70)
     assert on.layers.self_colliding and not off.layers.self_colliding
     assert on.substeps > off.substeps
     t = on.layers.sc_thickness
@@ -314,7 +317,7 @@ def test_fast_motion_promotes_failing_floating_vertices_and_demotes_them_after(t
                                                    dict(t=5.7, **up)]}, name="fling")
     runs = {}
     for promote in (False, True):
-        sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip=clip)
+        sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip=clip, calibration_frames=40)
         sim.layers.promote = promote
         worst, peak = 0.0, 0
         for f in range(40):

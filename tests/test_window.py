@@ -18,11 +18,14 @@ PREVIEW = str(ROOT / "assets" / "scenes" / "preview.toml")
 def display():
     """A private Xvfb display (installed by scripts/install-system-deps.sh)."""
     assert shutil.which("Xvfb"), "Xvfb missing: run scripts/install-system-deps.sh"
-    num = 90 + os.getpid() % 9
-    proc = subprocess.Popen(["Xvfb", f":{num}", "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+    r, w = os.pipe()                  # Xvfb picks a free display and writes its number to w
+    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24",
+                             "-nolisten", "tcp"], pass_fds=(w,),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(1.5)
-    assert proc.poll() is None, "Xvfb did not start"
+    os.close(w)
+    with os.fdopen(r) as f:
+        num = f.readline().strip()
+    assert proc.poll() is None and num, "Xvfb did not start"
     yield f":{num}"
     proc.terminate()
     proc.wait(timeout=10)
@@ -71,6 +74,23 @@ def _window(display, proc, timeout=120.0):
     raise AssertionError("the demo window did not appear")
 
 
+def _wait_for_frame(log, proc, frame, timeout=300.0):
+    """Until the demo's --log-json (rewritten every LOG_EVERY frames) reaches `frame`:
+    kernels compile and the layers take over in the first frames, and a drag
+    made while a frame stalls arrives as one event."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        assert proc.poll() is None, proc.communicate()[1]
+        try:
+            frames = json.loads(log.read_text())["frames"]
+            if frames and frames[-1]["frame"] >= frame:
+                return
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.3)
+    raise AssertionError(f"the demo did not reach frame {frame}")
+
+
 def _screen_point(p, size):
     """Where a world point appears in the demo's default view, (x, y) px from the top left."""
     from knit.avatar import Avatar
@@ -100,7 +120,7 @@ def test_dragging_the_arm_poses_the_mannequin(display, tmp_path):
                                  "--log-json", str(log), "--screenshot", str(shot)])
     try:
         x, y, w, h = _window(display, proc)
-        time.sleep(4.0)                                       # first frames compile kernels
+        _wait_for_frame(log, proc, 30)     # past the settle frames and the layers' takeover
         av = Avatar()
         j = av.joint_positions()
         px, py = _screen_point(0.55 * j[Bone.UPPERARM_L] + 0.45 * j[Bone.FOREARM_L], (w, h))
@@ -152,17 +172,18 @@ print(rss() - r0)
 """
 
 
-def test_memory_stays_bounded_over_600_frames(display, tmp_path):
+def test_memory_stays_bounded_over_600_frames(display, tmp_path, coarse_scene):
     """RSS growth from frame 100 to 600 of the demo (surface view: one mesh
     call a frame, plus the panel) stays within 50 MB of what GGUI itself
-    leaks for one mesh call a frame over the same frames."""
+    leaks for one mesh call a frame over the same frames. On the coarse
+    sweater: the live loop's memory does not depend on the gauge, its time does."""
     log = tmp_path / "log.json"
     env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", DISPLAY=display)
     ref = subprocess.run([sys.executable, "-c", _GGUI_REFERENCE], env=env, capture_output=True,
                          text=True, timeout=300)
     assert ref.returncode == 0, ref.stderr
     ggui = float(ref.stdout.split()[-1])
-    r = subprocess.run([sys.executable, str(ROOT / "main.py"), "demo", "--scene", PREVIEW,
+    r = subprocess.run([sys.executable, str(ROOT / "main.py"), "demo", "--scene", str(coarse_scene),
                         "--max-frames", "600", "--size", "320x180", "--view", "surface",
                         "--log-json", str(log)],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
