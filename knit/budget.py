@@ -592,8 +592,9 @@ class FrameBudget:
         m = c.last_ms
         lines = [f"budget {self.budget_ms:g} ms: {'/'.join(f'{r:.2f}' for r in c.current.ratios)}"
                  + ("" if c.current.remesh is False else f" remesh {c.current.remesh}"),
-                 f"  sim {m:.1f} ms (pred {c.predicted_ms():.1f}), {c.switches} switches"
-                 if math.isfinite(m) else f"  predicted {c.predicted_ms():.1f} ms"]
+                 f"  {m:.0f} ms (pred {c.predicted_ms():.0f}), {c.switches} switch"
+                 + ("" if c.switches == 1 else "es")
+                 if math.isfinite(m) else f"  predicted {c.predicted_ms():.0f} ms"]
         if c.unreachable:
             lines.append("  cheapest setting is over budget")
         return lines

@@ -903,7 +903,7 @@ class LiveDemo:
 
     def _slider(self, w, name, i):
         new = w.slider_float(name, self.ratios[i], 0.0, 1.0)
-        if new != self.ratios[i]:
+        if abs(new - self.ratios[i]) > 1e-6:      # a move, not GGUI's f32 round trip
             self.ratios[i] = new
             self._pending.add("ratios")
 
