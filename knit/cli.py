@@ -195,6 +195,9 @@ def make_parser() -> argparse.ArgumentParser:
     common(i)
     layered(i)
     i.add_argument("--json", action="store_true", help="print JSON")
+    i.add_argument("--remesh", action="store_true",
+                   help="also remesh the garment adaptively after the calibration pass and "
+                        "report it (vertices, largest F, smallest angle, mass change, ms)")
     b = sub.add_parser("bench", help="measure speed")
     common(b)
     layered(b)
@@ -268,6 +271,9 @@ def cmd_info(args) -> int:
     from knit.sim import KnitSim
     sim = KnitSim(scene, clip, substeps=args.substeps)
     info = sim.info()
+    if args.remesh or scene.remesh.enabled:      # after the calibration pass (sim at rest)
+        from knit.adaptive import remesh_summary
+        info["remesh"] = remesh_summary(sim)[0]
     if args.json:
         print(json.dumps(info))
     else:

@@ -110,6 +110,22 @@ class Layers:
 
 
 @dataclass(kw_only=True)
+class Remesh:
+    """Adaptive remeshing (DESIGN.md part 7, paper Fig. 6; knit.adaptive).
+    The finest edge is always one loop (a cell's diagonal, from the gauge)."""
+    enabled: bool = False           # remesh the simulation mesh (--remesh turns it on)
+    every: int = 30                 # frames K between remeshes
+    max_edge: float = 0.03          # m, the coarsest edge (at least one loop)
+    refine_angle: float = 0.3       # rad, the normal turn one edge may span (curvature)
+    velocity_weight: float = 10.0   # s, 1 / the velocity difference per metre one edge may span
+    loose_scale: float = 1.5        # tension multiplier on the loose layer (>= 1 refines)
+    floating_scale: float = 0.5     # tension multiplier on the floating layer (<= 1 coarsens)
+    max_aspect: float = 2.5         # longest / shortest edge the field may ask for
+    min_angle: float = 12.0         # degrees, no collapse makes a smaller angle
+    max_share: float = 0.15         # share of the frame time remeshing may take on average
+
+
+@dataclass(kw_only=True)
 class Render:
     """Picture."""
     width: int = 960                # px
@@ -134,12 +150,14 @@ class Scene:
     material: Material = field(default_factory=Material)
     simulation: Simulation = field(default_factory=Simulation)
     layers: Layers = field(default_factory=Layers)
+    remesh: Remesh = field(default_factory=Remesh)
     render: Render = field(default_factory=Render)
     path: str = ""                  # where it was read from (not a TOML key)
 
 
 _SECTIONS = {"mannequin": Mannequin, "gauge": Gauge, "ease": Ease,
-             "material": Material, "simulation": Simulation, "layers": Layers, "render": Render}
+             "material": Material, "simulation": Simulation, "layers": Layers, "remesh": Remesh,
+             "render": Render}
 
 # Keys that may be zero; every other number must be > 0.
 _MAY_BE_ZERO = {"ease.neck", "ease.bust", "ease.waist", "ease.hip", "ease.upper_arm",
@@ -148,7 +166,8 @@ _MAY_BE_ZERO = {"ease.neck", "ease.bust", "ease.waist", "ease.hip", "ease.upper_
                 "simulation.substeps", "simulation.gravity", "simulation.collision_margin",
                 "simulation.settle_frames", "render.fov", "layers.weight",
                 "layers.hysteresis", "layers.min_island", "layers.near_rigid_iterations",
-                "layers.self_collision_stiffness", "layers.calibration_frames"}
+                "layers.self_collision_stiffness", "layers.calibration_frames",
+                "remesh.velocity_weight"}
 _VECTORS = {"render.camera_position", "render.camera_lookat", "render.background",
             "render.garment_color", "render.body_color", "layers.ratios"}
 
@@ -255,6 +274,23 @@ def _check_relations(where: str, s: Scene) -> None:
         raise SceneError(f"{where}: layers.weight: must be <= 1, got {s.layers.weight}")
     if s.layers.hysteresis >= 0.5:
         raise SceneError(f"{where}: layers.hysteresis: must be < 0.5, got {s.layers.hysteresis}")
+    r, g = s.remesh, s.gauge
+    loop = math.hypot(g.wale_spacing, g.course_spacing)
+    if r.max_edge < loop:
+        raise SceneError(f"{where}: remesh.max_edge: must be at least one loop "
+                         f"({loop:.4g} m, a cell's diagonal), got {r.max_edge}")
+    if r.refine_angle > math.pi / 2:
+        raise SceneError(f"{where}: remesh.refine_angle: must be <= pi/2 rad, got {r.refine_angle}")
+    if r.loose_scale < 1.0:
+        raise SceneError(f"{where}: remesh.loose_scale: must be >= 1, got {r.loose_scale}")
+    if r.floating_scale > 1.0:
+        raise SceneError(f"{where}: remesh.floating_scale: must be <= 1, got {r.floating_scale}")
+    if r.max_aspect < 1.0:
+        raise SceneError(f"{where}: remesh.max_aspect: must be >= 1, got {r.max_aspect}")
+    if r.min_angle > 30.0:
+        raise SceneError(f"{where}: remesh.min_angle: must be <= 30 degrees, got {r.min_angle}")
+    if r.max_share > 1.0:
+        raise SceneError(f"{where}: remesh.max_share: must be <= 1, got {r.max_share}")
     if not (5.0 <= s.render.fov <= 120.0):
         raise SceneError(f"{where}: render.fov: must be between 5 and 120 degrees")
 

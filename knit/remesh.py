@@ -196,6 +196,15 @@ def _cross2(u: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return _wedge(b - a, c - a)
 
 
+def _inv2(A: np.ndarray) -> np.ndarray:
+    """Inverses of (...,2,2) matrices in closed form (numpy's batched inv is slow for 2x2)."""
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    out = np.empty_like(A)
+    out[..., 0, 0], out[..., 1, 1] = A[..., 1, 1] / det, A[..., 0, 0] / det
+    out[..., 0, 1], out[..., 1, 0] = -A[..., 0, 1] / det, -A[..., 1, 0] / det
+    return out
+
+
 def _wedge(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
 
@@ -236,7 +245,8 @@ def _shape_ok(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
 
 def tension_field(mesh: RemeshMesh, *, curvature_weight: float, velocity_weight: float,
                   min_edge: float, max_edge: float, layer: np.ndarray | None = None,
-                  layer_scale: tuple = (1.0, 0.5, 2.0)) -> np.ndarray:
+                  layer_scale: tuple = (1.0, 0.5, 2.0), normals: np.ndarray | None = None,
+                  metric: np.ndarray | None = None, max_aspect: float | None = None) -> np.ndarray:
     """Per-vertex tension tensor R_i, (V,2,2) float64 in 1/m^2, in material coordinates.
 
     Per face, with the material Jacobian D_u = [u1-u0, u2-u0]:
@@ -249,17 +259,26 @@ def tension_field(mesh: RemeshMesh, *, curvature_weight: float, velocity_weight:
                  velocity_weight (s) is 1 / the velocity difference (m/s per m of
                  material) one edge may span
     M_f = M_curv + M_vel (Narain et al. 2012, sec. 3), averaged to the vertices
-    weighted by material area. `layer` (V,) int Layer multiplies each vertex's
-    tensor by layer_scale[layer] (tight, floating, loose): > 1 refines (loose,
-    rich in folds), < 1 coarsens (floating, near rigid). Last, the eigenvalues
-    are clamped to [1/max_edge^2, 1/min_edge^2]: no edge longer than max_edge
-    (m) survives, and no edge of length <= min_edge (one loop) is ever split.
+    weighted by material area. The eigenvalues are clamped to
+    [1/max_edge^2, 1/min_edge^2]: no edge longer than max_edge (m) survives,
+    and no edge of length <= min_edge (one loop) is ever split. `layer` (V,)
+    int Layer multiplies each vertex's clamped tensor by layer_scale[layer]
+    (tight, floating, loose): > 1 refines (loose, rich in folds), < 1
+    coarsens (floating, near rigid) where the shape asks for more than
+    max_edge; the result is clamped again.
+
+    `normals` (V,3) replaces the mesh's own vertex normals (a chart cut from a
+    larger surface has one-sided normals on its cut). `metric` (V,2,2), the
+    rest surface's first fundamental form in these coordinates (world length^2
+    = u^T G u), makes the clamp act on world lengths (`clamp_in_metric`);
+    max_aspect bounds the anisotropy (see `clamp_tensor`).
     """
     u, f = mesh.u, mesh.faces
     du = np.stack([u[f[:, 1]] - u[f[:, 0]], u[f[:, 2]] - u[f[:, 0]]], axis=2)     # (F,2,2)
-    du_inv = np.linalg.inv(du)
+    du_inv = _inv2(du)
     m_face = np.zeros((len(f), 2, 2))
-    for field_, weight in ((mesh.vertex_normals(), curvature_weight), (mesh.v, velocity_weight)):
+    nrm = mesh.vertex_normals() if normals is None else np.asarray(normals, np.float64)
+    for field_, weight in ((nrm, curvature_weight), (mesh.v, velocity_weight)):
         if weight == 0.0:
             continue
         d = np.stack([field_[f[:, 1]] - field_[f[:, 0]], field_[f[:, 2]] - field_[f[:, 0]]], axis=2)
@@ -272,16 +291,57 @@ def tension_field(mesh: RemeshMesh, *, curvature_weight: float, velocity_weight:
         np.add.at(R, f[:, k], area[:, None, None] * m_face)
         np.add.at(w, f[:, k], area)
     R /= np.maximum(w, 1e-300)[:, None, None]
+    lo, hi = 1.0 / max_edge ** 2, 1.0 / min_edge ** 2
+    clamp = ((lambda T: clamp_in_metric(T, metric, lo, hi, max_aspect)) if metric is not None
+             else (lambda T: clamp_tensor(T, lo, hi, max_aspect)))
     if layer is not None:
-        R *= np.asarray(layer_scale, np.float64)[np.asarray(layer)][:, None, None]
-    return clamp_tensor(R, 1.0 / max_edge ** 2, 1.0 / min_edge ** 2)
+        # clamped first, so a loose layer refines even where the shape asks for
+        # nothing finer than max_edge; clamped again, so nothing leaves the bounds
+        R = clamp(R) * np.asarray(layer_scale, np.float64)[np.asarray(layer)][:, None, None]
+    return clamp(R)
 
 
-def clamp_tensor(R: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Symmetrise R (...,2,2) and clamp its eigenvalues to [lo, hi]."""
+def clamp_in_metric(R: np.ndarray, G: np.ndarray, lo: float, hi: float,
+                    max_aspect: float | None = None) -> np.ndarray:
+    """clamp_tensor measured in the metric G (...,2,2) (world length^2 =
+    u^T G u): R is taken to G^-1/2 R G^-1/2, where lengths are world lengths,
+    clamped there and brought back, so the bounds lo, hi are on world edges."""
+    lam, Q = np.linalg.eigh(0.5 * (G + np.swapaxes(G, -1, -2)))
+    lam = np.maximum(lam, 1e-300)
+    half = np.einsum("...ik,...k,...jk->...ij", Q, np.sqrt(lam), Q)
+    ihalf = np.einsum("...ik,...k,...jk->...ij", Q, 1.0 / np.sqrt(lam), Q)
+    Rw = clamp_tensor(ihalf @ R @ ihalf, lo, hi, max_aspect)
+    return half @ Rw @ half
+
+
+def surface_metric(X: np.ndarray, u: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,2,2) first fundamental form G = J^T J of the map u -> X (J = dX/du
+    per face, 3x2), averaged to the vertices by material area: a material
+    vector du has world length sqrt(du^T G du)."""
+    f = faces
+    du = np.stack([u[f[:, 1]] - u[f[:, 0]], u[f[:, 2]] - u[f[:, 0]]], axis=2)
+    dx = np.stack([X[f[:, 1]] - X[f[:, 0]], X[f[:, 2]] - X[f[:, 0]]], axis=2)
+    J = dx @ _inv2(du)
+    Gf = np.einsum("fki,fkj->fij", J, J)
+    area = np.abs(0.5 * _wedge(du[:, :, 0], du[:, :, 1]))
+    G = np.zeros((len(u), 2, 2))
+    w = np.zeros(len(u))
+    for k in range(3):
+        np.add.at(G, f[:, k], area[:, None, None] * Gf)
+        np.add.at(w, f[:, k], area)
+    return G / np.maximum(w, 1e-300)[:, None, None]
+
+
+def clamp_tensor(R: np.ndarray, lo: float, hi: float, max_aspect: float | None = None) -> np.ndarray:
+    """Symmetrise R (...,2,2) and clamp its eigenvalues to [lo, hi]; with
+    max_aspect, also raise the smaller one to at least larger / max_aspect^2,
+    so no element is asked to be more than max_aspect times longer one way
+    than the other (Narain et al. 2012 bound the aspect ratio likewise)."""
     R = 0.5 * (R + np.swapaxes(R, -1, -2))
     lam, Q = np.linalg.eigh(R)
     lam = np.clip(lam, lo, hi)
+    if max_aspect is not None:
+        lam = np.maximum(lam, lam[..., -1:] / max_aspect ** 2)
     return np.einsum("...ik,...k,...jk->...ij", Q, lam, Q)
 
 
@@ -300,7 +360,9 @@ class _State:
     """The mesh being remeshed, plus what rides along: R (V,2,2), the old
     vertex each vertex is (src, -1 for a vertex made by a split), and `dirty`
     (V,) bool, vertices whose star changed since collapses were last checked
-    (a collapse found invalid stays invalid until a or b turns dirty)."""
+    (a collapse found invalid stays invalid until a or b turns dirty), and
+    `locked` (V,) bool, vertices that must survive unchanged (a seam shared
+    with another chart)."""
     x: np.ndarray
     u: np.ndarray
     v: np.ndarray
@@ -308,6 +370,7 @@ class _State:
     src: np.ndarray
     faces: np.ndarray
     dirty: np.ndarray
+    locked: np.ndarray = None     # (V,) bool: never collapsed; no boundary edge between two split
 
     def touch(self, faces: np.ndarray) -> None:
         self.dirty[self.faces[faces].ravel()] = True
@@ -368,7 +431,10 @@ def _split_sweep(st: _State) -> np.ndarray:
     orientation carries over. Returns the ids of the faces made or changed."""
     con = connectivity(st.faces, len(st.u))
     Fe = st.metric(con.edges)
-    cand = np.nonzero(Fe > 1.0)[0]
+    split_ok = Fe > 1.0
+    if st.locked is not None:          # a locked boundary is shared: both sides must agree
+        split_ok &= ~(con.boundary & st.locked[con.edges[:, 0]] & st.locked[con.edges[:, 1]])
+    cand = np.nonzero(split_ok)[0]
     if len(cand) == 0:
         return np.zeros(0, np.int64)
     ef = con.edge_faces[cand]
@@ -385,6 +451,8 @@ def _split_sweep(st: _State) -> np.ndarray:
     st.R = np.concatenate([st.R, 0.5 * (st.R[i] + st.R[j])])
     st.src = np.concatenate([st.src, -np.ones(len(sel), np.int64)])
     st.dirty = np.concatenate([st.dirty, np.ones(len(sel), bool)])
+    if st.locked is not None:
+        st.locked = np.concatenate([st.locked, np.zeros(len(sel), bool)])
     mid = -np.ones(len(con.edges), np.int64)
     mid[sel] = new
     fm = mid[con.face_edges]                                      # (F,3)
@@ -480,6 +548,49 @@ def _flip_until_delaunay(st: _State, guard: bool = False, near: np.ndarray | Non
     return total
 
 
+def _quality_flips(st: _State, min_sine: float, max_sweeps: int = 16) -> int:
+    """Flip interior edges of triangles with an angle below the bound where the
+    flip raises the smaller of the two triangles' smallest angles (in material
+    space) and makes no edge with F > 1: the metric's Delaunay flips leave a
+    few slivers where the tensor is anisotropic. Returns the flips made."""
+    total = 0
+    for _ in range(max_sweeps):
+        f = st.faces
+        con = connectivity(f, len(st.u))
+        u = st.u
+        fs = _min_sine(u[f[:, 0]], u[f[:, 1]], u[f[:, 2]])
+        e = np.nonzero(~con.boundary)[0]
+        f0, f1 = con.edge_faces[e, 0], con.edge_faces[e, 1]
+        e = e[(fs[f0] < min_sine) | (fs[f1] < min_sine)]
+        if len(e) == 0:
+            break
+        f0, k0 = con.edge_faces[e, 0], con.edge_slot[e, 0]
+        f1, k1 = con.edge_faces[e, 1], con.edge_slot[e, 1]
+        i, j, k = f[f0, k0], f[f0, (k0 + 1) % 3], f[f0, (k0 + 2) % 3]
+        l = f[f1, (k1 + 2) % 3]
+        before = np.minimum(fs[f0], fs[f1])
+        after = np.minimum(_min_sine(u[k], u[i], u[l]), _min_sine(u[l], u[j], u[k]))
+        ok = (after > before * (1 + 1e-9)) & _shape_ok(u[k], u[i], u[l]) & _shape_ok(u[l], u[j], u[k])
+        ok &= edge_metric(st.R[k], st.R[l], u[l] - u[k]) <= 1.0
+        nv = len(u)
+        keys = con.edges[:, 0] * nv + con.edges[:, 1]
+        kl = np.minimum(k, l) * nv + np.maximum(k, l)
+        pos = np.clip(np.searchsorted(keys, kl), 0, len(keys) - 1)
+        ok &= keys[pos] != kl
+        c = np.nonzero(ok)[0]
+        if len(c) == 0:
+            break
+        rep_ = np.repeat(np.arange(len(c)), 2)
+        claim = np.stack([f0[c], f1[c]], axis=1).ravel()
+        pick = c[_greedy_independent(np.argsort(before[c], kind="stable"), _Claims(rep_, claim))]
+        faces = f.copy()
+        faces[f0[pick]] = np.stack([k[pick], i[pick], l[pick]], axis=1)
+        faces[f1[pick]] = np.stack([l[pick], j[pick], k[pick]], axis=1)
+        st.faces = faces
+        total += len(pick)
+    return total
+
+
 def _corners(u: np.ndarray, con: Connectivity) -> np.ndarray:
     """(V,) bool boundary corners: where the boundary turns, or meets itself."""
     nv = len(u)
@@ -521,6 +632,8 @@ def _collapse_candidates(st: _State, con: Connectivity, margin: float):
     a = np.concatenate([con.edges[ce, 0], con.edges[ce, 1]])
     b = np.concatenate([con.edges[ce, 1], con.edges[ce, 0]])
     ok = ~_corners(st.u, con)[a] & (~bnd_v[a] | bnd_e[eid])
+    if st.locked is not None:
+        ok &= ~st.locked[a]
     a, b, eid = a[ok], b[ok], eid[ok]
     A = sp.csr_matrix((np.ones(2 * len(con.edges)), (con.edges.ravel(), con.edges[:, ::-1].ravel())),
                       shape=(nv, nv))
@@ -530,7 +643,19 @@ def _collapse_candidates(st: _State, con: Connectivity, margin: float):
     return a[ok][order], b[ok][order], eid[ok][order]
 
 
-def _collapse_valid(st: _State, a, b, o, vf, start, normals, margin: float) -> np.ndarray:
+def _min_sine(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """Sine of the smallest angle of triangles (..., 2): each corner's sine is
+    |2 area| / (the product of its two edges); an angle near 180 degrees leaves
+    the other two small, so the smallest sine bounds the smallest angle."""
+    a2 = np.abs(_wedge(p1 - p0, p2 - p0))
+    l0 = np.linalg.norm(p2 - p1, axis=-1)
+    l1 = np.linalg.norm(p0 - p2, axis=-1)
+    l2 = np.linalg.norm(p1 - p0, axis=-1)
+    return a2 / np.maximum(np.maximum(l1 * l2, l2 * l0), np.maximum(l0 * l1, 1e-300))
+
+
+def _collapse_valid(st: _State, a, b, o, vf, start, normals, margin: float,
+                    min_sine: float = 0.0) -> np.ndarray:
     """(n,) bool: collapse a -> b keeps every surviving face of a (a replaced by
     b) counter-clockwise and non-degenerate in material space, turned by less
     than 90 degrees in world space, and creates no edge b-c with F > 1 - margin.
@@ -547,6 +672,8 @@ def _collapse_valid(st: _State, a, b, o, vf, start, normals, margin: float) -> n
     c1 = np.take_along_axis(fv, ((ka + 1) % 3)[:, None], axis=1)[:, 0]
     c2 = np.take_along_axis(fv, ((ka + 2) % 3)[:, None], axis=1)[:, 0]
     good = _shape_ok(u[br], u[c1], u[c2])
+    if min_sine > 0.0:
+        good &= _min_sine(u[br], u[c1], u[c2]) >= min_sine
     x1, x2, xb = x[c1], x[c2], x[br]
     good &= np.einsum("ij,ij->i", normals[face], _cross3(x1 - xb, x2 - xb)) > 0.0
     oo = o[rep]
@@ -562,7 +689,7 @@ def _cross3(p: np.ndarray, q: np.ndarray) -> np.ndarray:
                      p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]], axis=1)
 
 
-def _collapse_sweep(st: _State, margin: float) -> np.ndarray:
+def _collapse_sweep(st: _State, margin: float, min_sine: float = 0.0) -> np.ndarray:
     """Collapse an independent set of valid edge collapses, shortest (in F) first.
     Collapse (a -> b) removes vertex a and reconnects its faces to b; it claims
     the faces of a and of b, so collapses of one sweep never interact. Returns
@@ -576,7 +703,7 @@ def _collapse_sweep(st: _State, margin: float) -> np.ndarray:
     vf, start = _vertex_faces(st.faces, nv)
     f = st.faces
     normals = _cross3(st.x[f[:, 1]] - st.x[f[:, 0]], st.x[f[:, 2]] - st.x[f[:, 0]])
-    ok = _collapse_valid(st, a, b, con.opposite(f)[eid], vf, start, normals, margin)
+    ok = _collapse_valid(st, a, b, con.opposite(f)[eid], vf, start, normals, margin, min_sine)
     a, b = a[ok], b[ok]
     if len(a) == 0:
         return np.zeros(0, np.int64)
@@ -600,6 +727,8 @@ def _collapse_sweep(st: _State, margin: float) -> np.ndarray:
     st.faces = newid[faces]
     st.x, st.u, st.v, st.R, st.src = st.x[keepv], st.u[keepv], st.v[keepv], st.R[keepv], st.src[keepv]
     st.dirty = st.dirty[keepv]
+    if st.locked is not None:
+        st.locked = st.locked[keepv]
     return changed
 
 
@@ -610,7 +739,8 @@ class RemeshReport:
     """What a remesh did and how to map the new mesh onto the old one.
 
     splits, flips, collapses  operation counts;  passes  outer passes run
-    max_F            largest action factor F over the new mesh's edges (<= 1 on success)
+    max_F            largest action factor F over the new mesh's edges (<= 1 on success),
+                     locked boundary edges (which no pass may change) left out
     R                (V',2,2) tension tensors carried to the new vertices, 1/m^2
     origin_kind      (V',) int8 Origin of each new vertex
     origin_vertices  (V',3) int64 old vertex ids (-1 padding)
@@ -635,22 +765,32 @@ class RemeshReport:
 
 
 def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: int = 10,
-           max_sweeps: int = 200) -> tuple[RemeshMesh, RemeshReport]:
+           max_sweeps: int = 200, locked: np.ndarray | None = None,
+           min_angle_deg: float = 0.0) -> tuple[RemeshMesh, RemeshReport]:
     """Adapt the mesh to the tension field R (V,2,2) 1/m^2 (Narain et al. 2012).
 
     Each pass: split sweeps (each followed by Delaunay flips) until no edge has
     F > 1, then collapse sweeps (each followed by flips) until none is valid.
     Passes repeat until every F <= 1 or `max_passes`; `margin` is the collapse
     hysteresis (a collapse may create no edge with F > 1 - margin), and
-    `max_sweeps` caps the sweeps of one kind in a pass. Returns the new mesh
+    `max_sweeps` caps the sweeps of one kind in a pass. `locked` (V,) bool
+    marks vertices shared with another chart: never collapsed, and a boundary
+    edge between two of them is never split (an F > 1 there is left as it is).
+    `min_angle_deg` > 0: a collapse may create no triangle with a smaller
+    angle in material space, and a last sweep flips edges of the triangles
+    still below it where that helps (the metric's Delaunay flips alone leave
+    slivers where the tensor is anisotropic); not a guarantee.
+    Returns the new mesh
     and a RemeshReport (counts, the carried tensors, and the origin map)."""
     problems = mesh_problems(mesh)
     if problems:
         raise ValueError("remesh needs a valid material-space mesh: " + "; ".join(problems))
     R = np.asarray(R, np.float64)
     st = _State(mesh.x.copy(), mesh.u.copy(), mesh.v.copy(), R.copy(),
-                np.arange(mesh.vertex_count), mesh.faces.copy(), np.ones(mesh.vertex_count, bool))
+                np.arange(mesh.vertex_count), mesh.faces.copy(), np.ones(mesh.vertex_count, bool),
+                None if locked is None else np.asarray(locked, bool).copy())
     rep = RemeshReport()
+    min_sine = float(np.sin(np.radians(min_angle_deg)))
     rep.flips += _flip_until_delaunay(st)
 
     def split_phase() -> int:
@@ -668,7 +808,7 @@ def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: 
         done = 0
         for _ in range(max_sweeps):
             nv = len(st.u)
-            changed = _collapse_sweep(st, margin)
+            changed = _collapse_sweep(st, margin, min_sine)
             if nv == len(st.u):
                 break
             done += nv - len(st.u)
@@ -688,6 +828,8 @@ def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: 
     if rep.max_F > 1.0:                               # out of passes: end on splits
         rep.splits += split_phase()
         rep.max_F = _max_F(st)
+    if min_sine > 0.0:
+        rep.flips += _quality_flips(st, min_sine)
     new = RemeshMesh(st.x, st.u, st.v, st.faces)
     rep.R = st.R
     _origins(mesh, new, st.src, rep)
@@ -695,7 +837,11 @@ def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: 
 
 
 def _max_F(st: _State) -> float:
-    e = connectivity(st.faces, len(st.u)).edges
+    """Largest F over the edges a pass may change (a locked seam is left as it is)."""
+    con = connectivity(st.faces, len(st.u))
+    e = con.edges
+    if st.locked is not None:
+        e = e[~(con.boundary & st.locked[e[:, 0]] & st.locked[e[:, 1]])]
     return float(st.metric(e).max()) if len(e) else 0.0
 
 

@@ -295,3 +295,151 @@ def test_timing_20k_vertices():
           f"({rep.splits} splits, {rep.flips} flips, {rep.collapses} collapses, {rep.passes} passes); "
           f"locate {m.vertex_count} points: {1e3 * t_locate:.0f} ms")
     assert rep.max_F <= 1.0
+
+
+# ---------------------------------------------------------------- locked seams (knit.adaptive's charts)
+
+def test_locked_boundary_survives_and_is_never_split():
+    m = grid(12, 12, 0.004)
+    left = m.u[:, 0] < 1e-12                                         # the x = 0 side is shared
+    new, rep = remesh(m, uniform(m, np.eye(2) / 0.003 ** 2), locked=left)   # 4 mm edges, asks 3 mm
+    assert rep.splits > 0
+    assert mesh_problems(new) == []
+    on_left = new.u[:, 0] < 1e-12
+    assert on_left.sum() == left.sum()                               # no split on the seam
+    assert np.allclose(np.sort(new.u[on_left, 1]), np.sort(m.u[left, 1]))
+    coarse, rep2 = remesh(m, uniform(m, np.eye(2) / 0.05 ** 2), locked=left)
+    assert rep2.collapses > 0 and (coarse.u[:, 0] < 1e-12).sum() == left.sum()   # none collapsed
+
+
+def test_min_sine_is_the_smallest_angle():
+    from knit.remesh import _min_sine
+    rng = np.random.default_rng(9)
+    p = rng.normal(size=(200, 3, 2))
+    from knit.adaptive import triangle_angles
+    ang = triangle_angles(p.reshape(-1, 2), np.arange(600).reshape(200, 3)).min(axis=1)
+    assert np.allclose(_min_sine(p[:, 0], p[:, 1], p[:, 2]), np.sin(np.radians(ang)), atol=1e-9)
+
+
+# ---------------------------------------------------------------- the default sweater
+
+@pytest.fixture(scope="module")
+def sweater():
+    """The default garment, remeshed at rest with layers by region: loose hem,
+    floating sleeves, tight elsewhere (a stand-in for the calibrated labels)."""
+    from knit.adaptive import GarmentRemesher, params_from_scene
+    from knit.config import load_scene
+    from knit.garment import Piece, build_garment
+    scene = load_scene()
+    g = build_garment(scene)
+    labels = np.full(g.vertex_count, Layer.TIGHT, np.int8)
+    labels[(g.piece == Piece.BODY) & (g.course < 20)] = Layer.LOOSE
+    labels[(g.piece == Piece.SLEEVE_L) | (g.piece == Piece.SLEEVE_R)] = Layer.FLOATING
+    remesher = GarmentRemesher(g, params_from_scene(scene), scene.material.areal_density)
+    x = g.vertices.astype(np.float64)
+    res = remesher.first(x, np.zeros_like(x), labels)
+    return scene, g, labels, remesher, res
+
+
+def test_sweater_charts_are_planar_and_share_only_locked_vertices(sweater):
+    from knit.adaptive import garment_charts
+    _, g, _, _, _ = sweater
+    charts = garment_charts(g)
+    seen = np.zeros(g.vertex_count, np.int64)
+    for c in charts:
+        assert mesh_problems(RemeshMesh(g.vertices[c.vertex], c.u, None, c.faces)) == []
+        np.add.at(seen, np.unique(c.vertex), 1)
+    assert np.all(seen >= 1)
+    for c in charts:                                                 # shared -> locked
+        assert np.all(c.locked[seen[c.vertex] > 1])
+    assert sum(len(c.faces) for c in charts) == len(g.faces)
+
+
+def test_sweater_remesh_is_a_welded_oriented_manifold(sweater):
+    from knit.adaptive import mesh_report
+    _, g, _, _, res = sweater
+    m = res.mesh
+    assert mesh_report(m) == []
+    con = connectivity(m.faces, m.vertex_count)                      # raises if misoriented
+    # the seams are welded: the only open edges are the hem, the two cuffs and the neck
+    b = con.edges[con.boundary]
+    g_con = connectivity(g.faces.astype(np.int64), g.vertex_count)
+    n_loops = lambda e: len(np.unique(_components(e)))
+    assert n_loops(b) == n_loops(g_con.edges[g_con.boundary]) == 4
+    # outward, as the garment: face normals agree with the rest surface's
+    fn = np.cross(m.X[m.faces[:, 1]] - m.X[m.faces[:, 0]], m.X[m.faces[:, 2]] - m.X[m.faces[:, 0]])
+    ref = np.cross(g.vertices[g.faces[:, 1]] - g.vertices[g.faces[:, 0]],
+                   g.vertices[g.faces[:, 2]] - g.vertices[g.faces[:, 0]])
+    from scipy.spatial import cKDTree
+    near = cKDTree(g.vertices[g.faces].mean(axis=1)).query(m.X[m.faces].mean(axis=1))[1]
+    assert np.mean(np.einsum("ij,ij->i", fn, ref[near]) > 0) > 0.999
+
+
+def _components(edges):
+    """Connected component id of every edge's first vertex (union-find)."""
+    parent = {}
+
+    def find(a):
+        while parent.setdefault(a, a) != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+    for a, b in edges.tolist():
+        parent[find(a)] = find(b)
+    return [find(a) for a, _ in edges.tolist()]
+
+
+def test_sweater_remesh_quality_F_mass_and_size(sweater):
+    from knit.adaptive import triangle_angles
+    _, g, _, remesher, res = sweater
+    assert res.max_F <= 1.0 and res.max_F_locked <= 1.0              # every F <= 1, seams too
+    assert res.min_angle_deg >= 10.0                                  # material space
+    assert triangle_angles(res.mesh.X, res.mesh.faces).min() >= 10.0  # and on the rest surface
+    m0 = remesher.masses(remesher.uniform).sum()
+    assert abs(m0 - g.vertex_count * 0 - remesher.density * _area(g.vertices, g.faces)) < 1e-9 * m0
+    m1 = remesher.masses(res.mesh).sum()
+    assert abs(m1 - m0) <= 1e-3 * m0                                  # mass kept within 0.1 %
+    assert res.mesh.vertex_count <= 0.30 * g.vertex_count             # issue 5: at most 30 %
+    print(f"\nsweater remesh: {g.vertex_count} -> {res.mesh.vertex_count} vertices "
+          f"({res.mesh.vertex_count / g.vertex_count:.1%}), max F {res.max_F:.3f}, "
+          f"min angle {res.min_angle_deg:.1f} deg, mass {(m1 - m0) / m0:+.1e}, {res.ms:.0f} ms")
+
+
+def _area(V, F):
+    return 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()
+
+
+def test_sweater_layers_refine_loose_and_coarsen_floating(sweater):
+    from scipy.spatial import cKDTree
+    _, g, labels, remesher, res = sweater
+    x = g.vertices.astype(np.float64)
+    plain = remesher.first(x, np.zeros_like(x), np.full(g.vertex_count, Layer.TIGHT, np.int8))
+    tree = cKDTree(g.vertices)
+    count = lambda r, lab: int(np.sum(labels[tree.query(r.mesh.X)[1]] == lab))
+    assert count(res, Layer.LOOSE) > 1.3 * count(plain, Layer.LOOSE)          # loose: refined
+    assert count(res, Layer.FLOATING) < 0.8 * count(plain, Layer.FLOATING)    # floating: coarsened
+
+
+def test_sweater_remesh_is_deterministic_and_transfers_state(sweater):
+    _, g, labels, remesher, res = sweater
+    x = g.vertices.astype(np.float64)
+    again = remesher.first(x, np.zeros_like(x), labels)
+    assert np.array_equal(again.mesh.faces, res.mesh.faces)
+    assert np.array_equal(again.mesh.X, res.mesh.X) and np.array_equal(again.x, res.x)
+    # the transfer reproduces rest positions of the new vertices to within the
+    # chord of a loop-sized cell (a made vertex sits on the piecewise-linear rest surface)
+    T = res.transfer
+    assert np.allclose(np.asarray(T.sum(axis=1)).ravel(), 1.0)
+    assert np.linalg.norm(T @ x - res.mesh.X, axis=1).max() < 0.5e-3
+
+
+def test_bad_remesh_scene_key_exits_2_with_one_line(tmp_path, capsys):
+    from knit.cli import main
+    for body, what in (("max_edge = 0.001", "remesh.max_edge: must be at least one loop"),
+                       ("every = 0", "remesh.every: must be > 0"),
+                       ("floating_scale = 2.0", "remesh.floating_scale: must be <= 1")):
+        f = tmp_path / "s.toml"
+        f.write_text(f"[remesh]\n{body}\n")
+        assert main(["info", "--scene", str(f)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0]

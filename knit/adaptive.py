@@ -1,0 +1,517 @@
+"""Adaptive remeshing of the garment (DESIGN.md part 7, paper Fig. 6; issue 5).
+
+`knit.remesh` adapts one planar mesh in material space. The sweater is no
+such mesh: its courses are closed rings (the body and sleeve tubes), the
+sleeves are grafted onto the body at the underarm, and the yoke starts from
+the join round. So the garment is cut into four charts, one per piece, each a
+planar embedding of its cells:
+
+  tube (body, sleeves)  cut along the seam at the rings' first loop (t = 0):
+                        the seam vertices are duplicated, one copy each side,
+                        u = ((t - 1/2) P_r, y_r): P_r the ring's rest girth,
+                        y_r the rest distance up the piece (m)
+  yoke                  an annulus, no cut: u = rho_r (cos 2 pi t, sin 2 pi t),
+                        rho_r = neck girth / 2 pi + rest distance from the neck
+                        (the yoke decreases about 2 pi loops a course, so a
+                        flat annulus is close to isometric)
+
+Each chart is remeshed on its own. Vertices a chart shares with another (the
+seam's two copies, the grafted underarm, the join round) are locked: no edge
+between two of them is split and none of them is collapsed, so both sides
+stay identical and are welded back by their garment vertex id. The free
+boundaries (hem, cuffs, neck) remesh like any boundary of knit.remesh.
+
+Every vertex of an adaptive mesh keeps its chart coordinates; its rest
+position is the uniform (loop-lattice) rest garment interpolated there, so
+rest lengths are always measured on the same piecewise-linear rest surface.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from knit import remesh as rm
+from knit.garment import Garment, Piece
+
+
+@dataclass
+class Chart:
+    """One piece of the garment as a planar mesh in material space.
+
+    piece   Piece
+    vertex  (n,) int64 garment vertex id of each chart vertex (seam copies share one)
+    u       (n,2) float64 m, material coordinates, faces counter-clockwise in them
+    faces   (f,3) int64 chart-local vertex ids
+    locked  (n,) bool, shared with another chart or the seam's other side
+    """
+    piece: Piece
+    vertex: np.ndarray
+    u: np.ndarray
+    faces: np.ndarray
+    locked: np.ndarray
+
+
+def _ring_distance(V: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance from ring a's vertices to the nearest of ring b's, m."""
+    return float(cKDTree(V[b]).query(V[a])[0].mean())
+
+
+def lscm(X: np.ndarray, faces: np.ndarray, u0: np.ndarray) -> np.ndarray:
+    """Least-squares conformal map (Levy et al. 2002) of a disk-like mesh X (n,3)
+    to the plane, (n,2) m: angles kept, the two vertices of u0 (n,2) furthest
+    apart pinned where u0 has them, the result scaled to the rest area."""
+    f = faces
+    p0, p1, p2 = X[f[:, 0]], X[f[:, 1]], X[f[:, 2]]
+    e1 = p1 - p0
+    l1 = np.linalg.norm(e1, axis=1)
+    ax = e1 / l1[:, None]
+    nrm = np.cross(e1, p2 - p0)
+    area2 = np.linalg.norm(nrm, axis=1)
+    ay = np.cross(nrm / area2[:, None], ax)
+    z = np.stack([np.zeros(len(f)) + 0j, l1 + 0j, ((p2 - p0) * ax).sum(1) + 1j * ((p2 - p0) * ay).sum(1)], 1)
+    s = 1.0 / np.sqrt(area2)
+    W = np.stack([z[:, 2] - z[:, 1], z[:, 0] - z[:, 2], z[:, 1] - z[:, 0]], 1) * s[:, None]   # (F,3)
+    n = len(X)
+    rows = np.repeat(np.arange(len(f)), 3)
+    cols = f.ravel()
+    a, b = W.real.ravel(), W.imag.ravel()
+    # unknowns [u (n), v (n)]; rows: real parts then imaginary parts
+    A = sp.csr_matrix((np.concatenate([a, -b, b, a]),
+                       (np.concatenate([rows, rows, rows + len(f), rows + len(f)]),
+                        np.concatenate([cols, cols + n, cols, cols + n]))), shape=(2 * len(f), 2 * n))
+    i0 = int(np.argmin(u0[:, 0] + u0[:, 1]))
+    i1 = int(np.argmax(np.linalg.norm(u0 - u0[i0], axis=1)))
+    pin = np.array([i0, i1, i0 + n, i1 + n])
+    val = np.array([u0[i0, 0], u0[i1, 0], u0[i0, 1], u0[i1, 1]])
+    free = np.setdiff1d(np.arange(2 * n), pin)
+    Af, Ap = A[:, free], A[:, pin]
+    sol = spla.spsolve((Af.T @ Af).tocsc(), -(Af.T @ (Ap @ val)))
+    out = np.zeros(2 * n)
+    out[free], out[pin] = sol, val
+    u = np.stack([out[:n], out[n:]], axis=1)
+    area_u = np.abs(rm._cross2(u, f)).sum()
+    c = u[i0]
+    return c + (u - c) * np.sqrt(area2.sum() / area_u)
+
+
+def garment_charts(g: Garment, conformal: bool = True) -> list[Chart]:
+    """The four charts of a garment at rest (see the module docstring)."""
+    V = g.vertices
+    by_piece: dict[Piece, list] = {}
+    for band in g.bands:
+        by_piece.setdefault(Piece(g.ring_piece[band.upper]), []).append(band)
+    charts = []
+    for piece in (Piece.BODY, Piece.SLEEVE_L, Piece.SLEEVE_R, Piece.YOKE):
+        bands = by_piece[piece]
+        rings = [bands[0].lower] + [b.upper for b in bands]
+        t_of = {bands[0].lower: bands[0].t_lower}
+        t_of.update({b.upper: b.t_upper for b in bands})
+        step = [_ring_distance(V, g.rings[r0], g.rings[r1]) for r0, r1 in zip(rings[:-1], rings[1:])]
+        y = np.concatenate([[0.0], np.cumsum(step)])
+        F = np.concatenate([g.faces[b.faces[0]:b.faces[1]] for b in bands]).astype(np.int64)
+        # per (ring, vertex): t and the ring's coordinate
+        gid, t, r_of = [], [], []
+        for k, r in enumerate(rings):
+            gid.append(g.rings[r].astype(np.int64))
+            t.append(np.asarray(t_of[r], np.float64))
+            r_of.append(np.full(len(g.rings[r]), k))
+        gid, t, r_of = np.concatenate(gid), np.concatenate(t), np.concatenate(r_of)
+        # a garment vertex may sit on two rings of one chart only at a graft; keep its first
+        _, first = np.unique(gid, return_index=True)
+        keep = np.zeros(len(gid), bool)
+        keep[first] = True
+        gid, t, r_of = gid[keep], t[keep], r_of[keep]
+        local = -np.ones(g.vertex_count, np.int64)
+        local[gid] = np.arange(len(gid))
+        f = local[F]
+        assert np.all(f >= 0), "a band face uses a vertex of no ring of its piece"
+        girth = np.array([g.ring_girth(r) for r in rings])
+        if piece == Piece.YOKE:
+            rho = girth[-1] / (2 * np.pi) + (y[-1] - y)
+            ang = 2 * np.pi * t
+            u = np.stack([rho[r_of] * np.cos(ang), rho[r_of] * np.sin(ang)], axis=1)
+            seam = np.zeros(len(gid), bool)
+        else:
+            # the seam: at the back of the body (the front stays seamless), along
+            # the underarm of a sleeve (t = 0); faces spanning more than half a
+            # ring wrap around it
+            if piece == Piece.BODY:
+                t = (t - 0.5) % 1.0
+            tf = t[f]
+            wrap = tf.max(axis=1) - tf.min(axis=1) > 0.5
+            low = wrap[:, None] & (tf < 0.5)
+            dup_src = np.unique(f[low])
+            dup = -np.ones(len(gid), np.int64)
+            dup[dup_src] = len(gid) + np.arange(len(dup_src))
+            f = np.where(low, dup[f], f)
+            n0 = len(gid)
+            gid = np.concatenate([gid, gid[dup_src]])
+            t = np.concatenate([t, t[dup_src] + 1.0])
+            r_of = np.concatenate([r_of, r_of[dup_src]])
+            seam = np.zeros(len(gid), bool)
+            seam[dup_src] = True
+            seam[n0:] = True
+            u = np.stack([(t - 0.5) * girth[r_of], y[r_of]], axis=1)
+        area = rm._cross2(u, f)
+        if np.sum(area < 0) > len(f) // 2:                  # mirror: counter-clockwise in u
+            u[:, 0] = -u[:, 0]
+        if conformal:
+            uc = lscm(V[gid], f, u)
+            if np.all(rm._cross2(uc, f) > 0):
+                u = uc
+        charts.append(Chart(piece, gid, u, f, seam))
+    # vertices in more than one chart are locked in each
+    count = np.zeros(g.vertex_count, np.int64)
+    for c in charts:
+        np.add.at(count, np.unique(c.vertex), 1)
+    for c in charts:
+        c.locked |= count[c.vertex] > 1
+    return charts
+
+
+# ---------------------------------------------------------------- the adaptive mesh
+
+@dataclass(kw_only=True)
+class RemeshParams:
+    """What the tension field asks for (scene [remesh], knit.config.Remesh).
+
+    min_edge      m, the finest edge: one loop (a cell's diagonal, hypot(w, c))
+    max_edge      m, the coarsest edge the scene allows
+    refine_angle  rad, the normal turn one edge may span (curvature term)
+    velocity_weight  s, 1 / the velocity difference per metre one edge may span
+    layer_scale   (tight, floating, loose) multipliers of the tensor (> 1 refines)
+    max_aspect    longest over shortest edge the tensor may ask for
+    margin        collapse hysteresis of knit.remesh
+    min_angle_deg no collapse may make a triangle with a smaller angle
+    """
+    min_edge: float
+    max_edge: float
+    refine_angle: float = 0.3
+    velocity_weight: float = 0.0
+    layer_scale: tuple = (1.0, 0.5, 2.0)
+    max_aspect: float = 2.5
+    margin: float = 0.2
+    min_angle_deg: float = 12.0
+
+
+@dataclass
+class AdaptiveMesh:
+    """The garment's simulation mesh: the charts welded into one surface.
+
+    X       (V,3) float64 m, rest positions (the uniform rest garment interpolated)
+    faces   (F,3) int64, oriented as the garment (outward)
+    charts  list of Chart, `vertex` now the ids of this mesh
+    """
+    X: np.ndarray
+    faces: np.ndarray
+    charts: list
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.X)
+
+
+@dataclass
+class RemeshResult:
+    """One remesh of the garment.
+
+    mesh             the new AdaptiveMesh
+    x, v             (V',3) float64 current positions m / velocities m/s of its vertices
+    transfer         (V',V) scipy.sparse CSR, old per-vertex values -> new: each
+                     new vertex as a convex combination of the old vertices it
+                     lies among (kept: itself; made: its old edge or face)
+    max_F            largest F over the edges the pass could act on (all but locked seams)
+    max_F_locked     largest F on the locked seams (left as they are)
+    min_angle_deg    smallest triangle angle in material space
+    splits, flips, collapses  operation counts over the charts
+    ms               wall-clock time of the pass
+    """
+    mesh: AdaptiveMesh
+    x: np.ndarray
+    v: np.ndarray
+    transfer: object
+    max_F: float = 0.0
+    max_F_locked: float = 0.0
+    min_angle_deg: float = 0.0
+    splits: int = 0
+    flips: int = 0
+    collapses: int = 0
+    ms: float = 0.0
+    R: list = field(default_factory=list, repr=False)   # per chart (n,2,2)
+
+
+def triangle_angles(p: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,3) interior angles in degrees of triangles with corners p (V,d)."""
+    out = []
+    for k in range(3):
+        a, b, c = p[faces[:, k]], p[faces[:, (k + 1) % 3]], p[faces[:, (k + 2) % 3]]
+        d1, d2 = b - a, c - a
+        cos = np.sum(d1 * d2, -1) / np.maximum(np.linalg.norm(d1, axis=-1) * np.linalg.norm(d2, axis=-1), 1e-300)
+        out.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return np.stack(out, axis=1)
+
+
+# quadrature points (barycentric) and weights, exact for quadratics (Strang-Fix 6-point)
+_QA, _QB = 0.445948490915965, 0.091576213509771
+_QW = np.array([0.223381589678011] * 3 + [0.109951743655322] * 3)
+_QP = np.array([[1 - 2 * _QA, _QA, _QA], [_QA, 1 - 2 * _QA, _QA], [_QA, _QA, 1 - 2 * _QA],
+                [1 - 2 * _QB, _QB, _QB], [_QB, 1 - 2 * _QB, _QB], [_QB, _QB, 1 - 2 * _QB]])
+
+
+class GarmentRemesher:
+    """Remeshes a garment chart by chart against its uniform reference."""
+
+    def __init__(self, garment: Garment, params: RemeshParams, areal_density: float):
+        self.params = params
+        self.density = areal_density
+        self.reference = garment_charts(garment)
+        self.ref_mesh = [rm.RemeshMesh(garment.vertices[c.vertex], c.u, None, c.faces) for c in self.reference]
+        # kg per m^2 of material area, per reference face: the rest garment's
+        # areal density carried through each chart's distortion
+        self.kappa = []
+        for c in self.reference:
+            X = garment.vertices[c.vertex]
+            aw = 0.5 * np.linalg.norm(np.cross(X[c.faces[:, 1]] - X[c.faces[:, 0]],
+                                               X[c.faces[:, 2]] - X[c.faces[:, 0]]), axis=1)
+            self.kappa.append(areal_density * aw / (0.5 * rm._cross2(c.u, c.faces)))
+        self.uniform = AdaptiveMesh(garment.vertices.astype(np.float64).copy(),
+                                    garment.faces.astype(np.int64).copy(),
+                                    [Chart(c.piece, c.vertex.copy(), c.u.copy(), c.faces.copy(),
+                                           c.locked.copy()) for c in self.reference])
+        # 0.85: a locked edge then keeps F <= 1 even where the chart stretches it a little
+        self.start, self.start_map = split_long_seams(self.uniform, 0.85 * params.min_edge)
+
+    # ---- mass
+    def masses(self, mesh: AdaptiveMesh) -> np.ndarray:
+        """(V,) kg per vertex (one layer's share is half): a third of each face's
+        mass, the face's mass the reference density integrated over its
+        material area (6-point quadrature, each point located in the reference)."""
+        m = np.zeros(mesh.vertex_count)
+        for c, ref, kappa in zip(mesh.charts, self.ref_mesh, self.kappa):
+            tri = c.u[c.faces]                                          # (f,3,2)
+            pts = np.einsum("qk,fkd->fqd", _QP, tri).reshape(-1, 2)
+            face, _ = rm.locate(ref, pts)
+            k = (kappa[face].reshape(len(c.faces), -1) * _QW).sum(axis=1)
+            mf = k * 0.5 * rm._cross2(c.u, c.faces) / 3.0
+            for j in range(3):
+                np.add.at(m, c.vertex[c.faces[:, j]], mf)
+        return m
+
+    def rest_positions(self, chart_index: int, u: np.ndarray) -> np.ndarray:
+        ref = self.ref_mesh[chart_index]
+        face, bary = rm.locate(ref, u)
+        return rm.interpolate(ref, ref.x, face, bary)
+
+    def from_uniform(self, values: np.ndarray) -> np.ndarray:
+        """Per-vertex values of the uniform garment (V,...) on the start mesh
+        (its long seams split: a new vertex takes the mean of its edge's ends)."""
+        values = np.asarray(values)
+        P = self.start_map
+        if values.dtype.kind in "iub":          # labels: the heavier end's (the first on ties)
+            return values[np.asarray(P.argmax(axis=1)).ravel()]
+        return P @ values
+
+    def first(self, x: np.ndarray, v: np.ndarray, labels: np.ndarray | None = None) -> RemeshResult:
+        """The first remesh, from the uniform garment's state (V,3) x, v and labels;
+        the result's origins refer to the uniform garment's vertices."""
+        res = self.remesh(self.start, self.from_uniform(x), self.from_uniform(v),
+                          None if labels is None else self.from_uniform(labels))
+        res.transfer = (res.transfer @ self.start_map).tocsr()
+        return res
+
+    # ---- the pass
+    def tension(self, mesh: AdaptiveMesh, x: np.ndarray, v: np.ndarray,
+                labels: np.ndarray | None) -> list:
+        """Per chart (n,2,2) tension tensors from the current shape x, velocity
+        v and layer labels (see knit.remesh.tension_field)."""
+        p = self.params
+        normals = rm._vertex_normals(x, mesh.faces)
+        out = []
+        for c in mesh.charts:
+            cm = rm.RemeshMesh(x[c.vertex], c.u, v[c.vertex], c.faces)
+            G = rm.surface_metric(mesh.X[c.vertex], c.u, c.faces)
+            out.append(rm.tension_field(
+                cm, curvature_weight=1.0 / p.refine_angle, velocity_weight=p.velocity_weight,
+                min_edge=p.min_edge, max_edge=p.max_edge,
+                layer=None if labels is None else labels[c.vertex], layer_scale=p.layer_scale,
+                normals=normals[c.vertex], metric=G, max_aspect=p.max_aspect))
+        return out
+
+    def remesh(self, mesh: AdaptiveMesh, x: np.ndarray, v: np.ndarray,
+               labels: np.ndarray | None = None) -> RemeshResult:
+        """Adapt `mesh` (current state x, v of its vertices, layer labels) to
+        its tension field; the charts are remeshed independently and welded."""
+        t0 = time.perf_counter()
+        x = np.asarray(x, np.float64)
+        v = np.asarray(v, np.float64)
+        Rs = self.tension(mesh, x, v, labels)
+        news, reps = [], []
+        for c, R in zip(mesh.charts, Rs):
+            cm = rm.RemeshMesh(x[c.vertex], c.u, v[c.vertex], c.faces)
+            new, rep = rm.remesh(cm, R, margin=self.params.margin, locked=c.locked,
+                                 min_angle_deg=self.params.min_angle_deg)
+            news.append(new)
+            reps.append(rep)
+        # weld: a kept vertex is the old vertex it came from; a made one is new
+        nv_old = mesh.vertex_count
+        keys = []
+        fresh = nv_old
+        for c, new, rep in zip(mesh.charts, news, reps):
+            kept = rep.origin_kind == rm.Origin.VERTEX
+            key = np.where(kept, c.vertex[np.maximum(rep.origin_vertices[:, 0], 0)], -1)
+            made = np.nonzero(~kept)[0]
+            key[made] = fresh + np.arange(len(made))
+            fresh += len(made)
+            keys.append(key)
+        allkeys = np.unique(np.concatenate(keys))
+        gid = [np.searchsorted(allkeys, k) for k in keys]
+        nv = len(allkeys)
+        X = np.zeros((nv, 3))
+        xn = np.zeros((nv, 3))
+        vn = np.zeros((nv, 3))
+        ov = -np.ones((nv, 3), np.int64)
+        ow = np.zeros((nv, 3))
+        charts, faces = [], []
+        for ci, (c, new, rep, g) in enumerate(zip(mesh.charts, news, reps, gid)):
+            X[g] = self.rest_positions(ci, new.u)
+            xn[g], vn[g] = new.x, new.v
+            oid = rep.origin_vertices
+            ov[g] = np.where(oid >= 0, c.vertex[np.maximum(oid, 0)], -1)
+            ow[g] = rep.origin_weights
+            kept = rep.origin_kind == rm.Origin.VERTEX
+            locked = np.zeros(new.vertex_count, bool)
+            locked[kept] = c.locked[rep.origin_vertices[kept, 0]]
+            charts.append(Chart(c.piece, g, new.u, new.faces, locked))
+            faces.append(g[new.faces])
+        # locked vertices are the old ones, exactly (both sides agree)
+        old = allkeys < nv_old
+        X[old] = mesh.X[allkeys[old]]
+        xn[old], vn[old] = x[allkeys[old]], v[allkeys[old]]
+        out = AdaptiveMesh(X, np.concatenate(faces), charts)
+        ok = ov >= 0
+        transfer = sp.csr_matrix((ow[ok], (np.nonzero(ok)[0], ov[ok])), shape=(nv, nv_old))
+        res = RemeshResult(out, xn, vn, transfer, ms=0.0,
+                           splits=sum(r.splits for r in reps), flips=sum(r.flips for r in reps),
+                           collapses=sum(r.collapses for r in reps), R=[r.R for r in reps])
+        res.max_F, res.max_F_locked = _max_F(charts, res.R)
+        res.min_angle_deg = float(min(triangle_angles(c.u, c.faces).min() for c in charts))
+        res.ms = (time.perf_counter() - t0) * 1e3
+        return res
+
+
+def split_long_seams(mesh: AdaptiveMesh, limit: float) -> AdaptiveMesh:
+    """The mesh with every locked boundary edge (a seam shared by two charts)
+    longer than `limit` (m, at rest) split at its midpoint, the same new vertex
+    on both sides, until none is. Why: no pass may change a locked edge, and a
+    triangle on a locked edge longer than the tension field allows needs other
+    edges at least half as long: splits near it would never end (the grafted
+    underarm and the decreases leave a few such edges)."""
+    X = mesh.X.copy()
+    charts = [Chart(c.piece, c.vertex.copy(), c.u.copy(), c.faces.copy(), c.locked.copy())
+              for c in mesh.charts]
+    parents = []
+    for _ in range(16):
+        found = {}
+        per_chart = []
+        for c in charts:
+            con = rm.connectivity(c.faces, len(c.u))
+            e = con.edges
+            ge = np.sort(c.vertex[e], axis=1)
+            long_ = (con.boundary & c.locked[e[:, 0]] & c.locked[e[:, 1]]
+                     & (np.linalg.norm(X[ge[:, 1]] - X[ge[:, 0]], axis=1) > limit))
+            # one split per face and sweep
+            sel = np.nonzero(long_)[0]
+            _, first = np.unique(con.edge_faces[sel, 0], return_index=True)
+            sel = sel[first]
+            per_chart.append((con, sel, ge[sel]))
+            for key in map(tuple, ge[sel]):
+                found.setdefault(key, len(X) + len(found))
+        if not found:
+            break
+        keys = np.array(list(found))
+        parents.append(keys)
+        X = np.concatenate([X, 0.5 * (X[keys[:, 0]] + X[keys[:, 1]])])
+        for ci, (c, (con, sel, ge)) in enumerate(zip(charts, per_chart)):
+            if not len(sel):
+                continue
+            f, k = con.edge_faces[sel, 0], con.edge_slot[sel, 0]
+            a, b, r = c.faces[f, k], c.faces[f, (k + 1) % 3], c.faces[f, (k + 2) % 3]
+            m = len(c.u) + np.arange(len(sel))
+            faces = c.faces.copy()
+            faces[f] = np.stack([a, m, r], axis=1)
+            faces = np.concatenate([faces, np.stack([m, b, r], axis=1)])
+            charts[ci] = Chart(c.piece, np.concatenate([c.vertex, [found[tuple(x)] for x in ge]]),
+                               np.concatenate([c.u, 0.5 * (c.u[a] + c.u[b])]), faces,
+                               np.concatenate([c.locked, np.ones(len(sel), bool)]))
+    faces = np.concatenate([c.vertex[c.faces] for c in charts])
+    # each split vertex is the mean of its edge's ends, which may be split vertices too
+    n0 = mesh.vertex_count
+    P = sp.identity(n0, format="csr")
+    for keys in parents:
+        rows = np.repeat(np.arange(len(keys)), 2)
+        P = sp.vstack([P, sp.csr_matrix((np.full(2 * len(keys), 0.5), (rows, keys.ravel())),
+                                        shape=(len(keys), P.shape[0])) @ P], format="csr")
+    return AdaptiveMesh(X, faces, charts), P
+
+
+def _max_F(charts: list, Rs: list) -> tuple[float, float]:
+    """Largest F over the edges a pass may act on, and over the locked seams."""
+    free, seam = 0.0, 0.0
+    for c, R in zip(charts, Rs):
+        con = rm.connectivity(c.faces, len(c.u))
+        e = con.edges
+        F = rm.edge_metric(R[e[:, 0]], R[e[:, 1]], c.u[e[:, 1]] - c.u[e[:, 0]])
+        lk = con.boundary & c.locked[e[:, 0]] & c.locked[e[:, 1]]
+        free = max(free, float(F[~lk].max(initial=0.0)))
+        seam = max(seam, float(F[lk].max(initial=0.0)))
+    return free, seam
+
+
+def mesh_report(mesh: AdaptiveMesh) -> list[str]:
+    """Problems of the welded mesh: manifold, consistently oriented, every chart valid."""
+    out = []
+    try:
+        rm.connectivity(mesh.faces, mesh.vertex_count)
+    except ValueError as e:
+        out.append(f"welded: {e}")
+    if np.any(np.bincount(mesh.faces.ravel(), minlength=mesh.vertex_count) == 0):
+        out.append("welded: unused vertex")
+    for c in mesh.charts:
+        probs = rm.mesh_problems(rm.RemeshMesh(np.zeros((len(c.u), 3)), c.u, None, c.faces))
+        out.extend(f"{c.piece.name}: {p}" for p in probs)
+    return out
+
+
+def params_from_scene(scene) -> RemeshParams:
+    """RemeshParams of a scene's [remesh] section; the finest edge is one loop."""
+    r, g = scene.remesh, scene.gauge
+    return RemeshParams(min_edge=float(np.hypot(g.wale_spacing, g.course_spacing)),
+                        max_edge=r.max_edge, refine_angle=r.refine_angle,
+                        velocity_weight=r.velocity_weight,
+                        layer_scale=(1.0, r.floating_scale, r.loose_scale),
+                        max_aspect=r.max_aspect, min_angle_deg=r.min_angle)
+
+
+def remesh_summary(sim) -> tuple[dict, RemeshResult]:
+    """Remesh a KnitSim's garment in its current state (inner layer, its
+    layers' labels) and say how it went: info --json --remesh's record."""
+    V = sim.vertex_count
+    remesher = GarmentRemesher(sim.garment, params_from_scene(sim.scene),
+                               sim.scene.material.areal_density)
+    x = sim.model.positions()[:V].astype(np.float64)
+    v = sim.model.velocities()[:V].astype(np.float64)
+    labels = sim.layers.labels if sim.layers is not None else None
+    res = remesher.first(x, v, labels)
+    m0 = float(np.sum(sim.builder.arrays().mass))
+    m1 = float(np.sum(remesher.masses(res.mesh)))
+    rec = {"vertices_uniform": int(V), "vertices_adaptive": int(res.mesh.vertex_count),
+           "max_F": float(max(res.max_F, res.max_F_locked)),
+           "min_angle_deg": float(res.min_angle_deg),
+           "mass_change_rel": (m1 - m0) / m0, "ms": float(res.ms)}
+    return rec, res
