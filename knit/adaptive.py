@@ -515,3 +515,70 @@ def remesh_summary(sim) -> tuple[dict, RemeshResult]:
            "min_angle_deg": float(res.min_angle_deg),
            "mass_change_rel": (m1 - m0) / m0, "ms": float(res.ms)}
     return rec, res
+
+
+# ---------------------------------------------------------------- loops stay embedded
+
+@dataclass
+class Embedding:
+    """Points (a loop's bonding points, its anchor) embedded in an adaptive mesh.
+
+    chart   (P,) int64 chart of each point
+    face    (P,) int64 chart-local face it lies in (its material coordinates)
+    bary    (P,3) float64 barycentrics in that face
+    offset  (P,3) float64 m, the rest of the way to the point in the face's
+            frame (edge 0->1, in-plane normal to it, face normal): what the
+            flat face cannot show of the curved surface the point was on.
+            Set at a remesh so that no point moves; it turns with its face.
+    """
+    chart: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    offset: np.ndarray
+
+
+def _face_frames(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,3,3) orthonormal frames of triangles, columns (e1, e2, n)."""
+    e1 = x[faces[:, 1]] - x[faces[:, 0]]
+    n = np.cross(e1, x[faces[:, 2]] - x[faces[:, 0]])
+    e1 /= np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return np.stack([e1, np.cross(n, e1), n], axis=2)
+
+
+def embed(mesh: AdaptiveMesh, x: np.ndarray, chart: np.ndarray, u: np.ndarray,
+          points: np.ndarray | None = None) -> Embedding:
+    """Locate material points (chart (P,), u (P,2) m) in the mesh (spatial hash
+    in material space, knit.remesh.locate). With `points` (P,3), where they are
+    now, the offsets make embedded_positions return exactly them (no jump at a
+    remesh); without, they lie on the faces."""
+    chart = np.asarray(chart, np.int64)
+    face = np.zeros(len(chart), np.int64)
+    bary = np.zeros((len(chart), 3))
+    for ci, c in enumerate(mesh.charts):
+        sel = np.nonzero(chart == ci)[0]
+        if len(sel):
+            face[sel], bary[sel] = rm.locate(rm.RemeshMesh(np.zeros((len(c.u), 3)), c.u, None, c.faces), u[sel])
+    emb = Embedding(chart, face, bary, np.zeros((len(chart), 3)))
+    if points is not None:
+        on = embedded_positions(mesh, x, emb)
+        for ci, c in enumerate(mesh.charts):
+            sel = np.nonzero(chart == ci)[0]
+            fr = _face_frames(x[c.vertex], c.faces)[face[sel]]
+            emb.offset[sel] = np.einsum("pji,pj->pi", fr, np.asarray(points)[sel] - on[sel])
+    return emb
+
+
+def embedded_positions(mesh: AdaptiveMesh, x: np.ndarray, emb: Embedding) -> np.ndarray:
+    """(P,3) m, the embedded points on the mesh in state x (V,3): barycentric in
+    their face plus the offset in the face's frame."""
+    out = np.zeros((len(emb.chart), 3))
+    for ci, c in enumerate(mesh.charts):
+        sel = np.nonzero(emb.chart == ci)[0]
+        if not len(sel):
+            continue
+        xc = x[c.vertex]
+        corners = c.faces[emb.face[sel]]
+        fr = _face_frames(xc, c.faces)[emb.face[sel]]
+        out[sel] = np.einsum("pk,pkd->pd", emb.bary[sel], xc[corners]) + np.einsum("pij,pj->pi", fr, emb.offset[sel])
+    return out

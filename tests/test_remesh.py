@@ -443,3 +443,33 @@ def test_bad_remesh_scene_key_exits_2_with_one_line(tmp_path, capsys):
         assert main(["info", "--scene", str(f)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and what in err[0]
+
+
+def test_sweater_loops_stay_embedded_no_point_jumps(sweater):
+    """Loops' material points (every lattice vertex: a loop's anchor; every
+    cell centroid: inside its cell, where bonding points are) located in the
+    new mesh: at a remesh no point moves more than 0.5 mm (issue 5, part 4),
+    at the first remesh from the lattice and at a second one; the offsets
+    turn with their faces (a rigid motion moves the points rigidly)."""
+    from knit.adaptive import embed, embedded_positions
+    _, g, _, remesher, res = sweater
+    ref = remesher.uniform
+    chart = np.concatenate([np.full(len(c.u), i) for i, c in enumerate(ref.charts)]
+                           + [np.full(len(c.faces), i) for i, c in enumerate(ref.charts)])
+    u = np.concatenate([c.u for c in ref.charts] + [c.u[c.faces].mean(axis=1) for c in ref.charts])
+    x0 = g.vertices.astype(np.float64)
+    p0 = embedded_positions(ref, x0, embed(ref, x0, chart, u))
+    flat = embedded_positions(res.mesh, res.x, embed(res.mesh, res.x, chart, u))
+    emb = embed(res.mesh, res.x, chart, u, points=p0)
+    p1 = embedded_positions(res.mesh, res.x, emb)
+    assert np.linalg.norm(p1 - p0, axis=1).max() <= 0.5e-3
+    again = remesher.remesh(res.mesh, res.x, res.v)
+    emb2 = embed(again.mesh, again.x, chart, u, points=p1)
+    assert np.linalg.norm(embedded_positions(again.mesh, again.x, emb2) - p1, axis=1).max() <= 0.5e-3
+    th = 0.7
+    rot = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    moved = embedded_positions(res.mesh, res.x @ rot.T + [0.1, 0.2, -0.3], emb)
+    assert np.allclose(moved, p0 @ rot.T + [0.1, 0.2, -0.3], atol=1e-12)
+    print(f"\nflat faces alone (no offsets) would move yarn points by up to "
+          f"{1e3 * np.linalg.norm(flat - p0, axis=1).max():.2f} mm; second remesh "
+          f"{again.ms:.0f} ms ({again.splits} splits, {again.collapses} collapses)")
