@@ -582,3 +582,95 @@ def embedded_positions(mesh: AdaptiveMesh, x: np.ndarray, emb: Embedding) -> np.
         fr = _face_frames(xc, c.faces)[emb.face[sel]]
         out[sel] = np.einsum("pk,pkd->pd", emb.bary[sel], xc[corners]) + np.einsum("pij,pj->pi", fr, emb.offset[sel])
     return out
+
+
+# ---------------------------------------------------------------- springs on an adaptive mesh
+
+def course_directions(g: Garment, charts: list) -> list:
+    """Per reference chart, (f,2) unit course direction in material space of each
+    face: its edge along a ring (both ends in one course of one piece)."""
+    out = []
+    for c in charts:
+        key = g.piece[c.vertex].astype(np.int64) * 100000 + g.course[c.vertex]
+        d = np.zeros((len(c.faces), 2))
+        for k in range(3):
+            a, b = c.faces[:, k], c.faces[:, (k + 1) % 3]
+            same = (key[a] == key[b]) & ~np.any(d, axis=1)
+            d[same] = c.u[b[same]] - c.u[a[same]]
+        none = ~np.any(d, axis=1)
+        d[none] = [1.0, 0.0]
+        out.append(d / np.linalg.norm(d, axis=1, keepdims=True))
+    return out
+
+
+def build_adaptive_cuboid(remesher: GarmentRemesher, g: Garment, mesh: AdaptiveMesh, scene,
+                          positions: np.ndarray | None = None):
+    """The two-layer cuboid particle system (knit.cuboid's spring kinds) on an
+    adaptive mesh: particles inner = vertex, outer = V + vertex; rest lengths
+    from the rest geometry (mesh.X and its normals); edges classified by their
+    angle to the course in material space (< 22.5 deg course, > 67.5 deg wale,
+    between: shear); stiffness scaled so a homogeneous strain stores the same
+    energy per area as on the loop lattice: k_e = k_kind (L_kind / L_e)^2
+    A_e / (w c), A_e the rest area of the faces beside the edge (doubled on a
+    boundary, as the lattice's boundary springs are whole), L_kind the
+    lattice spacing of the kind; volumetric springs by the vertex's area.
+    Masses from GarmentRemesher.masses, half per layer. Returns the builder."""
+    from knit.cuboid import _stiffness
+    from knit.particles import ParticleSystemBuilder, SpringType
+    if not hasattr(remesher, "course_dir"):
+        remesher.course_dir = course_directions(g, remesher.reference)
+    w, c_, t = scene.gauge.wale_spacing, scene.gauge.course_spacing, scene.gauge.thickness
+    X, F = mesh.X, mesh.faces
+    nv = mesh.vertex_count
+    N = rm._vertex_normals(X, F)
+    P = np.concatenate([X, X + t * N])
+    mass = 0.5 * remesher.masses(mesh)
+    b = ParticleSystemBuilder()
+    b.add_particles(P if positions is None else positions, np.concatenate([mass, mass]))
+    con = rm.connectivity(F, nv)
+    e = con.edges
+    opp = con.opposite(F)
+    # course direction at each edge's material midpoint, from the chart of one of its faces
+    chart_of_face = np.concatenate([np.full(len(ch.faces), i) for i, ch in enumerate(mesh.charts)])
+    local_face = np.concatenate([np.arange(len(ch.faces)) for ch in mesh.charts])
+    f0 = con.edge_faces[:, 0]
+    cosang = np.zeros(len(e))
+    for ci, ch in enumerate(mesh.charts):
+        sel = np.nonzero(chart_of_face[f0] == ci)[0]
+        lf = ch.faces[local_face[f0[sel]]]
+        slot = con.edge_slot[sel, 0]
+        ua = ch.u[np.take_along_axis(lf, slot[:, None], 1)[:, 0]]
+        ub = ch.u[np.take_along_axis(lf, ((slot + 1) % 3)[:, None], 1)[:, 0]]
+        face, _ = rm.locate(remesher.ref_mesh[ci], 0.5 * (ua + ub))
+        d = (ub - ua) / np.maximum(np.linalg.norm(ub - ua, axis=1, keepdims=True), 1e-300)
+        cosang[sel] = np.abs(np.sum(d * remesher.course_dir[ci][face], axis=1))
+    kind = np.where(cosang > np.cos(np.radians(22.5)), SpringType.STRETCH_COURSE,
+                    np.where(cosang < np.cos(np.radians(67.5)), SpringType.STRETCH_WALE, SpringType.SHEAR))
+    area_f = 0.5 * np.linalg.norm(np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]), axis=1)
+    A_e = np.where(con.boundary, 2.0 * area_f[f0], area_f[f0] + area_f[np.maximum(con.edge_faces[:, 1], 0)])
+    L = np.linalg.norm(X[e[:, 1]] - X[e[:, 0]], axis=1)
+    L_kind = {SpringType.STRETCH_COURSE: w, SpringType.STRETCH_WALE: c_,
+              SpringType.SHEAR: float(np.hypot(w, c_))}
+    k_of = _stiffness(scene)
+    scale = np.array([L_kind[SpringType(k)] for k in kind]) ** 2 / L ** 2 * A_e / (w * c_)
+    rest = lambda i, j: np.linalg.norm(P[j] - P[i], axis=1)
+    across = (opp[:, 0] >= 0) & (opp[:, 1] >= 0)
+    stretch = kind != SpringType.SHEAR
+    for layer in (0, nv):
+        for kd in (SpringType.STRETCH_COURSE, SpringType.STRETCH_WALE, SpringType.SHEAR):
+            s = kind == kd
+            i, j = e[s, 0] + layer, e[s, 1] + layer
+            b.add_springs(i, j, rest(i, j), k_of[kd] * scale[s], kd)
+        for kd, s in ((SpringType.SHEAR, ~stretch & across), (SpringType.BENDING, stretch & across)):
+            i, j = opp[s, 0] + layer, opp[s, 1] + layer
+            b.add_springs(i, j, rest(i, j), k_of[kd] * scale[s], kd)
+    va = np.zeros(nv)
+    for k in range(3):
+        np.add.at(va, F[:, k], area_f / 3.0)
+    vs = va / (w * c_)                                  # a lattice vertex owns one cell
+    i = np.arange(nv)
+    b.add_springs(i, i + nv, rest(i, i + nv), k_of[SpringType.VOLUMETRIC] * vs, SpringType.VOLUMETRIC)
+    for a_, c2 in ((e[stretch, 0], e[stretch, 1]), (e[stretch, 1], e[stretch, 0])):
+        kk = k_of[SpringType.VOLUMETRIC_DIAGONAL] * scale[stretch]
+        b.add_springs(a_, c2 + nv, rest(a_, c2 + nv), kk, SpringType.VOLUMETRIC_DIAGONAL)
+    return b

@@ -473,3 +473,34 @@ def test_sweater_loops_stay_embedded_no_point_jumps(sweater):
     print(f"\nflat faces alone (no offsets) would move yarn points by up to "
           f"{1e3 * np.linalg.norm(flat - p0, axis=1).max():.2f} mm; second remesh "
           f"{again.ms:.0f} ms ({again.splits} splits, {again.collapses} collapses)")
+
+
+def test_adaptive_springs_store_the_lattice_energy_of_a_homogeneous_strain(sweater):
+    """Stiffness scaled with edge length (k (L_kind/L)^2 A/(w c)): a homogeneous
+    stretch of the rest garment stores about the same stretch and shear energy
+    on the adaptive mesh as on the loop lattice (knit.cuboid), and the stability
+    bound and substeps follow from the new masses and springs."""
+    from knit.adaptive import build_adaptive_cuboid
+    from knit.cuboid import build_cuboid
+    from knit.particles import SpringType, stable_dt, substeps_for
+    scene, g, _, remesher, res = sweater
+    lat = build_cuboid(g, scene).arrays()
+    ada = build_adaptive_cuboid(remesher, g, res.mesh, scene).arrays()
+    assert abs(ada.mass.sum() - lat.mass.sum()) <= 1e-3 * lat.mass.sum()
+
+    def energy(a, strain):
+        x = a.x * strain
+        ij = a.spring_ij
+        s = np.isin(a.spring_kind, [SpringType.STRETCH_COURSE, SpringType.STRETCH_WALE, SpringType.SHEAR])
+        d = np.linalg.norm(x[ij[s, 1]] - x[ij[s, 0]], axis=1) - a.spring_rest[s]
+        return 0.5 * np.sum(a.spring_k[s] * d * d)
+    for strain in (np.array([1.0, 1.01, 1.0]), np.array([1.01, 1.0, 1.01])):   # up the wales, around
+        r = energy(ada, strain) / energy(lat, strain)
+        print(f"\nenergy adaptive / lattice under strain {strain}: {r:.3f}")
+        assert 0.5 < r < 2.0         # measured 1.56 up the wales, 1.08 around: not yet mesh independent
+    dt = stable_dt(ada.mass, ada.spring_ij, ada.spring_k, damping=scene.material.damping)
+    dt0 = stable_dt(lat.mass, lat.spring_ij, lat.spring_k, damping=scene.material.damping)
+    n, n0 = substeps_for(1 / 30, dt), substeps_for(1 / 30, dt0)
+    print(f"substeps adaptive {n} vs lattice {n0}; particles {len(ada.x)} vs {len(lat.x)}, "
+          f"springs {len(ada.spring_ij)} vs {len(lat.spring_ij)}")
+    assert 0 < n and len(ada.x) < 0.3 * len(lat.x)
