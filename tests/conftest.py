@@ -6,6 +6,8 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):   # as knit/__init__.py: before numpy
+    os.environ.setdefault(_var, "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
