@@ -410,7 +410,7 @@ def layer_counts(sim):
 
 PRESETS = {"1": (0.35, 0.30, 0.35), "2": (0.2, 0.6, 0.2), "3": (0.1, 0.8, 0.1)}
 VIEWS = ("both", "yarn", "surface", "layers", "particles", "springs", "mesh", "proxy")
-LESSON_VIEWS = ("body", "bonding")      # views only the lesson uses (`v` does not cycle them)
+LESSON_VIEWS = ("body", "bonding", "adaptive")   # views only the lesson uses (`v` does not cycle them)
 HELP = ("left drag on the body: pose (torso bends/twists the spine)",
         "right drag: orbit    W/S or Up/Down: zoom    A/D or Left/Right: orbit",
         "space: pause    r: reset    m: next clip    v: next view",
@@ -457,11 +457,11 @@ LESSON = (
                 "The hybrid model: the region factor sigma = a G/Gmax + (1-a) D/Dmax (dynamic gap, "
                 "detail) splits the garment into tight (blue) and loose (red) layers, simulated "
                 "by the particles, and a floating layer (amber), near-rigid. Now {ratios}."),
-    LessonStage("adaptive mesh", "mesh",
-                "The simulation mesh. Adaptive remeshing (Fig. 6, knit/remesh.py) splits edges "
-                "whose action factor F = u^T R u exceeds 1, flips them for shape and merges "
-                "where F stays below 1: fine in folds, coarse where smooth. It is not live in "
-                "the simulation yet; this is the mesh it would adapt."),
+    LessonStage("adaptive mesh", "adaptive",
+                "Adaptive remeshing (Fig. 6, knit/adaptive.py): a tension field R from curvature, "
+                "velocity and layer; edges with F = u^T R u > 1 (eq. 4) split, flips keep the "
+                "triangles well shaped, edges that stay under 1 collapse: fine in folds, coarse "
+                "where smooth. {adaptive}"),
 )
 
 
@@ -482,12 +482,67 @@ def lesson_caption(index: int, sim, yarn=None, width: int = 78) -> list[str]:
     layers = getattr(sim, "layers", None)
     ratios = getattr(layers, "ratios", None)
     text = stage.caption.format(
+        adaptive=adaptive_caption(getattr(sim, "lesson_adaptive", None), sim),
         particles=sim.particle_count, springs=getattr(sim.model, "spring_count", "?"),
         loops=sim.garment.loop_count, bonding=pl.bp_count if pl is not None else "the",
         ratios=("tight / floating / loose " + " / ".join(f"{r:.2f}" for r in ratios))
         if ratios is not None else "full physics")
     head = f"lesson {index + 1}/{len(LESSON)}: {stage.name}   (n: next stage)"
     return [head] + textwrap.wrap(text, width)
+
+
+def adaptive_caption(adaptive, sim) -> str:
+    """The adaptive-mesh stage's figures: the mesh the remesher built from the
+    garment's shape when the stage opened (LessonMesh), or how to see it."""
+    if adaptive is None:
+        return "(The mesh is built when this stage opens.)"
+    n, V = adaptive.vertex_count, sim.vertex_count
+    return (f"Built from the garment's shape when this stage opened, in {adaptive.ms / 1e3:.1f} s: "
+            f"{n} vertices for the loop lattice's {V} ({100 * n / V:.0f} %), max F "
+            f"{adaptive.max_F:.2f}, smallest angle {adaptive.min_angle:.0f} deg; drawn over the "
+            f"moving garment (each vertex rides on the lattice it was cut from).")
+
+
+class LessonMesh:
+    """The lesson's adaptive mesh: knit.adaptive's remesh of the garment as it
+    is now, kept as the sparse map from the lattice's vertices to its own
+    (RemeshResult.transfer), so each frame it follows the simulation:
+    x_adaptive = transfer @ x_lattice (the layer the surface is drawn
+    from). Its edges go into a
+    line index field, its vertices into a position field, both allocated once."""
+
+    def __init__(self, sim):
+        import taichi as ti
+        from knit.adaptive import GarmentRemesher, params_from_scene
+        t0 = time.perf_counter()
+        V = sim.vertex_count
+        remesher = GarmentRemesher(sim.garment, params_from_scene(sim.scene),
+                                   sim.scene.material.areal_density)
+        x = sim.model.positions()[:V].astype(np.float64)
+        v = sim.model.velocities()[:V].astype(np.float64)
+        res = remesher.first(x, v, sim.layers.labels if sim.layers is not None else None)
+        self.transfer = res.transfer.tocsr()
+        faces = np.asarray(res.mesh.faces, np.int64)
+        edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],
+                                                  faces[:, [2, 0]]]), axis=1), axis=0)
+        self.vertex_count, self.edge_count = res.mesh.vertex_count, len(edges)
+        self.max_F = float(max(res.max_F, res.max_F_locked))
+        self.min_angle = float(res.min_angle_deg)
+        self.x = ti.Vector.field(3, ti.f32, shape=self.vertex_count)
+        self.lines = ti.field(ti.i32, shape=edges.size)
+        self.lines.from_numpy(edges.astype(np.int32).ravel())
+        self.ms = (time.perf_counter() - t0) * 1e3
+
+    def follow(self, sim, layer: int = 0, lift: float = 0.5) -> None:
+        """Move the mesh's vertices with one of the lattice's layers (0 inner,
+        1 outer: the one the surface is drawn from), lifted `lift` loop
+        thicknesses outward (along outer - inner) so the lines are not buried
+        in the surface they are drawn on."""
+        V = sim.vertex_count
+        x = sim.model.positions()[:2 * V].astype(np.float64)
+        inner, outer = x[:V], x[V:]
+        p = (outer if layer else inner) + lift * (outer - inner)
+        self.x.from_numpy((self.transfer @ p).astype(np.float32))
 
 
 # ===================================================================== the views
@@ -597,6 +652,12 @@ class ViewPainter:
             idx, n = self._spring_lines()
             s.mesh(r.verts, index_count=nb, **common)
             s.lines(sim.model.x, width=1.0, indices=idx, color=(0.9, 0.3, 0.3), index_count=n)
+        elif view == "adaptive":               # the lesson: the remesher's mesh, riding along
+            mesh = self.adaptive_mesh()
+            mesh.follow(sim, r.surface_layer)
+            s.mesh(r.verts, index_count=nf, **common)
+            s.lines(mesh.x, width=1.0, indices=mesh.lines, color=(0.08, 0.08, 0.1),
+                    index_count=2 * mesh.edge_count)
         elif view == "mesh":
             s.mesh(r.verts, index_count=nb, **common)
             s.mesh(r.verts, indices=r.indices, normals=r.normals, color=(0.1, 0.1, 0.1),
@@ -615,6 +676,15 @@ class ViewPainter:
         r.scene.ambient_light((0.35, 0.35, 0.38))
         cp = np.asarray(r.camera.curr_position, np.float64)
         r.scene.point_light(pos=tuple(cp + np.array([1.5, 2.0, 0.5])), color=(0.8, 0.8, 0.8))
+
+    def adaptive_mesh(self) -> LessonMesh:
+        """The lesson's adaptive mesh, built on first use (seconds: a terminal
+        line says so); `sim.lesson_adaptive` keeps it for the caption."""
+        m = getattr(self.sim, "lesson_adaptive", None)
+        if m is None:
+            print("knitsim: lesson: remeshing the garment's current shape ...", flush=True)
+            m = self.sim.lesson_adaptive = LessonMesh(self.sim)
+        return m
 
     def _spring_lines(self):
         """The outer layer's stretch springs as a line index field (built once)."""

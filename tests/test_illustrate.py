@@ -163,8 +163,9 @@ def test_lesson_captions_are_filled_from_the_simulation(ctx):
 
 
 def test_lesson_views_draw_headless(ti_cpu):
-    """The two views only the lesson has: the body alone, and the bonding points
-    (from the yarn's field) over it; rendered by GGUI headless."""
+    """The views only the lesson has: the body alone, the bonding points (from
+    the yarn's field) over it, and the adaptive mesh over the surface; rendered
+    by GGUI headless."""
     from knit.config import load_scene
     from knit.demo_ui import OrbitCamera, ViewPainter
     from knit.session import Session
@@ -176,7 +177,7 @@ def test_lesson_views_draw_headless(ti_cpu):
         cam.apply(s.renderer.camera)
         p = ViewPainter(s)
         img = {}
-        for view in ("body", "surface", "bonding"):
+        for view in ("body", "surface", "bonding", "adaptive"):
             p.draw(view, tuple(cam.eye))
             img[view] = s.renderer.capture().astype(np.float64)
         assert s.renderer.yarn is not None                       # bonding built the yarn
@@ -186,5 +187,16 @@ def test_lesson_views_draw_headless(ti_cpu):
             assert im.std() > 10.0, view
         assert np.abs(img["bonding"] - img["body"]).mean() > 1.0  # the points are drawn
         assert np.abs(img["surface"] - img["body"]).mean() > 1.0  # the body view hides the garment
+        assert np.abs(img["adaptive"] - img["surface"]).mean() > 1.0  # the mesh's lines are drawn
+        # the adaptive mesh: fewer vertices than the lattice, and riding on it: its map
+        # from the lattice is a convex combination (rows sum to 1, no negative weight)
+        mesh = s.sim.lesson_adaptive
+        assert 0 < mesh.vertex_count < s.sim.vertex_count and mesh.max_F <= 1.0 + 1e-9
+        rows = np.asarray(mesh.transfer.sum(axis=1)).ravel()
+        np.testing.assert_allclose(rows, 1.0, atol=1e-9)
+        assert mesh.transfer.data.min() >= -1e-12
+        from knit.demo_ui import LESSON, lesson_caption
+        text = " ".join(lesson_caption(len(LESSON) - 1, s.sim))
+        assert f"{mesh.vertex_count} vertices for the loop lattice's {s.sim.vertex_count}" in text
     finally:
         s.close()
