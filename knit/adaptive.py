@@ -270,6 +270,7 @@ class GarmentRemesher:
     def __init__(self, garment: Garment, params: RemeshParams, areal_density: float):
         self.params = params
         self.density = areal_density
+        self.garment = garment
         self.reference = garment_charts(garment)
         self.ref_mesh = [rm.RemeshMesh(garment.vertices[c.vertex], c.u, None, c.faces) for c in self.reference]
         # kg per m^2 of material area, per reference face: the rest garment's
@@ -286,6 +287,22 @@ class GarmentRemesher:
                                            c.locked.copy()) for c in self.reference])
         # 0.85: a locked edge then keeps F <= 1 even where the chart stretches it a little
         self.start, self.start_map = split_long_seams(self.uniform, 0.85 * params.min_edge)
+        # kg, the lattice's particle-mass floor (knit.cuboid.lumped_mass: half the median)
+        from knit.cuboid import vertex_areas
+        self.mass_floor = 0.5 * float(np.median(0.5 * areal_density
+                                                 * vertex_areas(garment.vertices, garment.faces)))
+
+    def lattice_rates(self, scene) -> tuple[float, float]:
+        """(omega_max^2 1/s^2, damping rate 1/s) bounds of the loop lattice's
+        particle system (knit.particles.stable_dt): an adaptive mesh's
+        masses are floored to stay within them."""
+        if getattr(self, "_rates", None) is None:
+            from knit.cuboid import build_cuboid
+            h = build_cuboid(self.garment, scene).arrays()
+            ksum = np.bincount(h.spring_ij.ravel(), weights=np.repeat(h.spring_k, 2), minlength=len(h.mass))
+            csum = np.bincount(h.spring_ij.ravel(), minlength=len(h.mass)) * scene.material.damping
+            self._rates = (float(np.max(2.0 * ksum / h.mass)), float(np.max(2.0 * csum / h.mass)))
+        return self._rates
 
     # ---- mass
     def masses(self, mesh: AdaptiveMesh) -> np.ndarray:
@@ -603,74 +620,253 @@ def course_directions(g: Garment, charts: list) -> list:
     return out
 
 
-def build_adaptive_cuboid(remesher: GarmentRemesher, g: Garment, mesh: AdaptiveMesh, scene,
+def _membrane_q(d: np.ndarray) -> np.ndarray:
+    """(..., 3) q = (dx^2, dy^2, dx dy) / L of edges d (..., 2) m: a spring k
+    along d stores 0.5 k (q . e)^2 under a homogeneous strain e = (e_cc, e_ww,
+    2 e_cw) in the (course, wale) frame."""
+    return np.stack([d[..., 0] ** 2, d[..., 1] ** 2, d[..., 0] * d[..., 1]], axis=-1) / \
+        np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+MODULUS_CAP = 1.5     # a lattice face's modulus at most this x the median (trace)
+
+
+def lattice_moduli(remesher: "GarmentRemesher", scene) -> list:
+    """Per reference chart, (f,3,3) N/m, the loop lattice's in-plane stretch
+    and shear springs (knit.cuboid) as a membrane over each lattice face:
+    energy per rest area 0.5 e^T C e. A face holds half of each spring of its
+    edges (course w, wale c and the cell's diagonal: shared with the face
+    across) and half of the cell's other diagonal (the pair across the
+    diagonal edge). The lattice's springs keep their stiffness where its
+    cells are not w x c (girths with ease, decreases), so the modulus is
+    measured face by face, not from the nominal gauge."""
+    if getattr(remesher, "_moduli", None) is not None:
+        return remesher._moduli
+    from knit.cuboid import _stiffness
+    from knit.particles import SpringType
+    k_of = _stiffness(scene)
+    out = []
+    for gv, d, area, _ in course_frames(remesher, remesher.uniform):
+        cos = np.abs(d[..., 0]) / np.linalg.norm(d, axis=2)
+        k = np.where(cos > np.cos(np.radians(22.5)), k_of[SpringType.STRETCH_COURSE],
+                     np.where(cos < np.cos(np.radians(67.5)), k_of[SpringType.STRETCH_WALE],
+                              k_of[SpringType.SHEAR]))
+        q = _membrane_q(d)
+        C = np.einsum("fk,fka,fkb->fab", 0.5 * k, q, q)
+        diag = np.argmin(np.abs(cos - np.cos(np.radians(45.0))), axis=1)
+        other = d[np.arange(len(d)), diag] * [1.0, -1.0]          # the cell's other diagonal
+        qo = _membrane_q(other)
+        C += 0.5 * k_of[SpringType.SHEAR] * np.einsum("fa,fb->fab", qo, qo)
+        C /= area[:, None, None]
+        # a decrease's sliver faces give a few wild moduli (up to 30x the median):
+        # the lattice's own mass floor hides them, an adaptive face would inherit them
+        tr = np.trace(C, axis1=1, axis2=2)
+        C *= np.minimum(1.0, MODULUS_CAP * np.median(tr) / np.maximum(tr, 1e-300))[:, None, None]
+        out.append(C)
+    remesher._moduli = out
+    return out
+
+
+def fit_edge_stiffness(d: np.ndarray, area: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """(F,3) N/m, the stiffness of each triangle's three edge springs so that
+    together they store the membrane energy of C (F,3,3) over the triangle's
+    area (F,) m^2 for every homogeneous strain, as nearly as three springs
+    can: least squares on sum_e k_e q_e q_e^T = A C (Frobenius norm), with
+    k >= 0 (an edge whose stiffness would be negative is dropped and the
+    other two refitted). d (F,3,2) m the edges in the (course, wale) frame.
+    Why per triangle: the stiffness then depends on the local shape of the
+    mesh only, not on how edges happen to line up with the lattice, so a
+    coarse and a fine region carry the same modulus (mesh independence);
+    after van Gelder 1998, who fits springs to a triangle's membrane energy."""
+    q = _membrane_q(d)
+    M = np.einsum("fad,fbd->fab", q, q) ** 2               # <q_a q_a^T, q_b q_b^T>_F = (q_a . q_b)^2
+    rhs = area[:, None] * np.einsum("fad,fde,fae->fa", q, C, q)
+    active = np.ones(d.shape[:2], bool)
+    k = np.zeros(d.shape[:2])
+    for _ in range(3):
+        Ma = np.where(active[:, :, None] & active[:, None, :], M, 0.0) + np.eye(3)[None] * (~active)[:, :, None]
+        k = np.linalg.solve(Ma, np.where(active, rhs, 0.0)[..., None])[..., 0]
+        neg = active & (k < 0)
+        if not neg.any():
+            break
+        active &= ~neg
+    return np.maximum(k, 0.0)
+
+
+def course_frames(remesher: "GarmentRemesher", mesh: AdaptiveMesh):
+    """Per chart of the mesh, (global face corners (f,3), edge vectors (f,3,2) m
+    of each face's half-edges k -> k+1 in its own (course, wale) frame on the
+    rest surface, rest areas (f,) m^2, unit course directions (f,3)). The course direction comes from the
+    reference face under the face's material centroid, carried onto the rest
+    triangle by the face's affine map u -> X."""
+    if not hasattr(remesher, "course_dir"):
+        remesher.course_dir = course_directions(remesher.garment, remesher.reference)
+    out = []
+    for ci, ch in enumerate(mesh.charts):
+        gv = ch.vertex[ch.faces]
+        P, U = mesh.X[gv], ch.u[ch.faces]                      # (f,3,3), (f,3,2)
+        E3 = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]], axis=2)      # (f,3,2)
+        E2 = np.stack([U[:, 1] - U[:, 0], U[:, 2] - U[:, 0]], axis=2)      # (f,2,2)
+        face, _ = rm.locate(remesher.ref_mesh[ci], U.mean(axis=1))
+        t = np.einsum("fij,fj->fi", E3, np.linalg.solve(E2, remesher.course_dir[ci][face][..., None])[..., 0])
+        n = np.cross(E3[..., 0], E3[..., 1])
+        area = 0.5 * np.linalg.norm(n, axis=1)
+        n /= np.maximum(2.0 * area[:, None], 1e-300)
+        t -= n * np.sum(t * n, axis=1, keepdims=True)
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+        b = np.cross(n, t)
+        e = np.roll(P, -1, axis=1) - P                          # half-edge k: corner k -> k+1
+        d = np.stack([np.einsum("fkd,fd->fk", e, t), np.einsum("fkd,fd->fk", e, b)], axis=2)
+        out.append((gv, d, area, t))
+    return out
+
+
+def build_adaptive_cuboid(remesher: "GarmentRemesher", g: Garment, mesh: AdaptiveMesh, scene,
                           positions: np.ndarray | None = None):
     """The two-layer cuboid particle system (knit.cuboid's spring kinds) on an
     adaptive mesh: particles inner = vertex, outer = V + vertex; rest lengths
-    from the rest geometry (mesh.X and its normals); edges classified by their
-    angle to the course in material space (< 22.5 deg course, > 67.5 deg wale,
-    between: shear); stiffness scaled so a homogeneous strain stores the same
-    energy per area as on the loop lattice: k_e = k_kind (L_kind / L_e)^2
-    A_e / (w c), A_e the rest area of the faces beside the edge (doubled on a
-    boundary, as the lattice's boundary springs are whole), L_kind the
-    lattice spacing of the kind; volumetric springs by the vertex's area.
-    Masses from GarmentRemesher.masses, half per layer. Returns the builder."""
+    from the rest geometry (mesh.X and its normals).
+
+    In-plane springs are the mesh edges on each layer, classified by their
+    angle to the course (< 22.5 deg course, > 67.5 deg wale, between: shear);
+    their stiffness is fitted per triangle to the loop lattice's membrane
+    modulus there (fit_edge_stiffness, lattice_moduli), so a homogeneous strain
+    stores the lattice's energy per area whatever the mesh (no pair across an
+    edge: the fit already carries the shear). Bending springs (the pair
+    across each stretch edge) and the diagonal volumetric springs are scaled
+    k (L_kind / L)^2 A_e / (w c), A_e the rest area beside the edge (doubled
+    on a boundary); straight volumetric springs by the vertex's area.
+    Masses from GarmentRemesher.masses, half per layer, floored as the
+    lattice's are (knit.cuboid.lumped_mass) at half the lattice's median
+    particle mass, the total kept: a locked seam's crowded vertices would
+    otherwise set the stability bound. Returns the builder."""
     from knit.cuboid import _stiffness
     from knit.particles import ParticleSystemBuilder, SpringType
-    if not hasattr(remesher, "course_dir"):
-        remesher.course_dir = course_directions(g, remesher.reference)
     w, c_, t = scene.gauge.wale_spacing, scene.gauge.course_spacing, scene.gauge.thickness
     X, F = mesh.X, mesh.faces
     nv = mesh.vertex_count
     N = rm._vertex_normals(X, F)
     P = np.concatenate([X, X + t * N])
     mass = 0.5 * remesher.masses(mesh)
-    b = ParticleSystemBuilder()
-    b.add_particles(P if positions is None else positions, np.concatenate([mass, mass]))
+    springs = []                                     # (i, j, rest, k, kind); the masses' floor needs them
     con = rm.connectivity(F, nv)
     e = con.edges
     opp = con.opposite(F)
-    # course direction at each edge's material midpoint, from the chart of one of its faces
-    chart_of_face = np.concatenate([np.full(len(ch.faces), i) for i, ch in enumerate(mesh.charts)])
-    local_face = np.concatenate([np.arange(len(ch.faces)) for ch in mesh.charts])
-    f0 = con.edge_faces[:, 0]
+    key = e[:, 0] * nv + e[:, 1]                               # sorted (connectivity's order)
+    moduli = lattice_moduli(remesher, scene)
+    k_edge = np.zeros(len(e))
     cosang = np.zeros(len(e))
-    for ci, ch in enumerate(mesh.charts):
-        sel = np.nonzero(chart_of_face[f0] == ci)[0]
-        lf = ch.faces[local_face[f0[sel]]]
-        slot = con.edge_slot[sel, 0]
-        ua = ch.u[np.take_along_axis(lf, slot[:, None], 1)[:, 0]]
-        ub = ch.u[np.take_along_axis(lf, ((slot + 1) % 3)[:, None], 1)[:, 0]]
-        face, _ = rm.locate(remesher.ref_mesh[ci], 0.5 * (ua + ub))
-        d = (ub - ua) / np.maximum(np.linalg.norm(ub - ua, axis=1, keepdims=True), 1e-300)
-        cosang[sel] = np.abs(np.sum(d * remesher.course_dir[ci][face], axis=1))
+    for ci, (gv, d, area, _) in enumerate(course_frames(remesher, mesh)):
+        ref_face, _ = rm.locate(remesher.ref_mesh[ci], mesh.charts[ci].u[mesh.charts[ci].faces].mean(axis=1))
+        kf = fit_edge_stiffness(d, area, moduli[ci][ref_face])
+        a, bb = gv, np.roll(gv, -1, axis=1)
+        idx = np.searchsorted(key, (np.minimum(a, bb) * nv + np.maximum(a, bb)).ravel())
+        np.add.at(k_edge, idx, kf.ravel())
+        cosang[idx] = (np.abs(d[..., 0]) / np.maximum(np.linalg.norm(d, axis=2), 1e-300)).ravel()
     kind = np.where(cosang > np.cos(np.radians(22.5)), SpringType.STRETCH_COURSE,
                     np.where(cosang < np.cos(np.radians(67.5)), SpringType.STRETCH_WALE, SpringType.SHEAR))
+    f0 = con.edge_faces[:, 0]
     area_f = 0.5 * np.linalg.norm(np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]), axis=1)
     A_e = np.where(con.boundary, 2.0 * area_f[f0], area_f[f0] + area_f[np.maximum(con.edge_faces[:, 1], 0)])
     L = np.linalg.norm(X[e[:, 1]] - X[e[:, 0]], axis=1)
-    L_kind = {SpringType.STRETCH_COURSE: w, SpringType.STRETCH_WALE: c_,
-              SpringType.SHEAR: float(np.hypot(w, c_))}
+    L_kind = np.where(kind == SpringType.STRETCH_COURSE, w,
+                      np.where(kind == SpringType.STRETCH_WALE, c_, float(np.hypot(w, c_))))
     k_of = _stiffness(scene)
-    scale = np.array([L_kind[SpringType(k)] for k in kind]) ** 2 / L ** 2 * A_e / (w * c_)
+    scale = L_kind ** 2 / L ** 2 * A_e / (w * c_)
     rest = lambda i, j: np.linalg.norm(P[j] - P[i], axis=1)
     across = (opp[:, 0] >= 0) & (opp[:, 1] >= 0)
     stretch = kind != SpringType.SHEAR
+    live = k_edge > 0
+    ij = np.concatenate([e[live], e[live] + nv])
+    kind2 = np.concatenate([kind[live], kind[live]])
+    k_edge *= mode_factor(remesher, scene, (P, F, course_frames(remesher, mesh), ij,
+                                            np.concatenate([k_edge[live]] * 2)), kind2)
     for layer in (0, nv):
         for kd in (SpringType.STRETCH_COURSE, SpringType.STRETCH_WALE, SpringType.SHEAR):
-            s = kind == kd
+            s = (kind == kd) & live
             i, j = e[s, 0] + layer, e[s, 1] + layer
-            b.add_springs(i, j, rest(i, j), k_of[kd] * scale[s], kd)
-        for kd, s in ((SpringType.SHEAR, ~stretch & across), (SpringType.BENDING, stretch & across)):
-            i, j = opp[s, 0] + layer, opp[s, 1] + layer
-            b.add_springs(i, j, rest(i, j), k_of[kd] * scale[s], kd)
+            springs.append((i, j, rest(i, j), k_edge[s], kd))
+        s = stretch & across
+        i, j = opp[s, 0] + layer, opp[s, 1] + layer
+        springs.append((i, j, rest(i, j), k_of[SpringType.BENDING] * scale[s], SpringType.BENDING))
     va = np.zeros(nv)
     for k in range(3):
         np.add.at(va, F[:, k], area_f / 3.0)
     vs = va / (w * c_)                                  # a lattice vertex owns one cell
     i = np.arange(nv)
-    b.add_springs(i, i + nv, rest(i, i + nv), k_of[SpringType.VOLUMETRIC] * vs, SpringType.VOLUMETRIC)
+    springs.append((i, i + nv, rest(i, i + nv), k_of[SpringType.VOLUMETRIC] * vs, SpringType.VOLUMETRIC))
     for a_, c2 in ((e[stretch, 0], e[stretch, 1]), (e[stretch, 1], e[stretch, 0])):
         kk = k_of[SpringType.VOLUMETRIC_DIAGONAL] * scale[stretch]
-        b.add_springs(a_, c2 + nv, rest(a_, c2 + nv), kk, SpringType.VOLUMETRIC_DIAGONAL)
+        springs.append((a_, c2 + nv, rest(a_, c2 + nv), kk, SpringType.VOLUMETRIC_DIAGONAL))
+    # the stability bound: no particle stiffer for its mass than the lattice's
+    # stiffest (knit.particles.stable_dt's Gershgorin rates), besides the floor
+    ij = np.concatenate([np.stack([sp_[0], sp_[1]], 1) for sp_ in springs])
+    kk = np.concatenate([sp_[3] for sp_ in springs])
+    ksum = np.bincount(ij.ravel(), weights=np.repeat(kk, 2), minlength=2 * nv)
+    csum = np.bincount(ij.ravel(), minlength=2 * nv) * scene.material.damping
+    w2, gmax = remesher.lattice_rates(scene)
+    mass = np.concatenate([mass, mass])
+    floor = np.maximum(remesher.mass_floor, np.maximum(2.0 * ksum / w2, 2.0 * csum / max(gmax, 1e-300)))
+    b = ParticleSystemBuilder()
+    b.add_particles(P if positions is None else positions, floor_masses(mass, floor))
+    for i, j, r, k, kd in springs:
+        b.add_springs(i, j, r, k, kd)
     return b
+
+
+def floor_masses(mass: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """(N,) kg, masses raised to floor (N,) where below it, the total kept by
+    taking the difference from the others in proportion (a few passes)."""
+    total = mass.sum()
+    m = mass.copy()
+    for _ in range(4):
+        m = np.maximum(m, floor)
+        free = m > floor
+        extra = m.sum() - total
+        if extra <= 1e-15 * total or not free.any():
+            break
+        m[free] -= extra * m[free] / m[free].sum()
+    return m
+
+
+def mode_energies(x: np.ndarray, faces: np.ndarray, frames: list, ij: np.ndarray, k: np.ndarray,
+                  group: np.ndarray, groups: int) -> np.ndarray:
+    """(3, groups) sum of k q_s^2 over springs ij (M,2) (particles: vertex, or
+    V + vertex on the outer layer) per group (M,), for the uniform strains
+    s = course, wale, shear in each spring's own frame (the course frame of
+    its first vertex: the mean of its faces' courses, from `frames`, a
+    course_frames result). x (2V,3) the particles at rest."""
+    V = len(x) // 2
+    t = np.zeros((V, 3))
+    for gv, _, area, tf in frames:
+        for c in range(3):
+            np.add.at(t, gv[:, c], area[:, None] * tf)
+    n = rm._vertex_normals(x[:V], faces)
+    t -= n * np.sum(t * n, axis=1, keepdims=True)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    b = np.cross(n, t)
+    v = ij[:, 0] % V
+    e = x[ij[:, 1]] - x[ij[:, 0]]
+    q = _membrane_q(np.stack([np.sum(e * t[v], 1), np.sum(e * b[v], 1)], axis=1))
+    return np.stack([np.bincount(group, weights=k * q[:, s] ** 2, minlength=groups) for s in range(3)])
+
+
+def mode_factor(remesher, scene, ada: tuple, kind: np.ndarray) -> float:
+    """One factor on the fitted in-plane stiffness so the whole mesh stores the
+    loop lattice's stretch and shear energy summed over a uniform course,
+    wale and shear strain (each spring's own frame). Why: three springs
+    cannot hold a lattice cell's modulus exactly (it has four constants), so
+    the per-triangle fit comes out about 15 % soft on any mesh; one factor
+    takes that out (per mode factors, a 3x3 solve, overfit the frames and
+    made a twist 1.33x stiffer). `ada` the adaptive (x, faces, frames, ij, k)
+    of those springs; clamped to [0.5, 2]."""
+    if getattr(remesher, "_mode_target", None) is None:
+        from knit.cuboid import build_cuboid
+        from knit.particles import SpringType
+        h = build_cuboid(remesher.garment, scene).arrays()
+        s = h.spring_kind <= SpringType.SHEAR
+        remesher._mode_target = mode_energies(
+            h.x, remesher.garment.faces, course_frames(remesher, remesher.uniform),
+            h.spring_ij[s].astype(np.int64), h.spring_k[s], np.zeros(int(s.sum()), np.int64), 1)[:, 0]
+    E = mode_energies(*ada, kind, 3)                     # (mode, kind)
+    return float(np.clip(remesher._mode_target.sum() / E.sum(), 0.5, 2.0))

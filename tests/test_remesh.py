@@ -476,10 +476,13 @@ def test_sweater_loops_stay_embedded_no_point_jumps(sweater):
 
 
 def test_adaptive_springs_store_the_lattice_energy_of_a_homogeneous_strain(sweater):
-    """Stiffness scaled with edge length (k (L_kind/L)^2 A/(w c)): a homogeneous
-    stretch of the rest garment stores about the same stretch and shear energy
-    on the adaptive mesh as on the loop lattice (knit.cuboid), and the stability
-    bound and substeps follow from the new masses and springs."""
+    """Mesh independence: the same smooth deformation of the rest garment (a
+    1 % stretch up the wales, 1 % around, a twist of 0.01 rad per 10 cm: a
+    shear of the tubes) stores the lattice's stretch and shear energy on the
+    adaptive mesh within 15 % (per-triangle fit to the lattice's membrane
+    modulus, knit.adaptive.fit_edge_stiffness); the masses, floored like the
+    lattice's and to its stiffness per mass, keep the total within 0.1 % and
+    need no more substeps than the lattice (Gershgorin bound, stable_dt)."""
     from knit.adaptive import build_adaptive_cuboid
     from knit.cuboid import build_cuboid
     from knit.particles import SpringType, stable_dt, substeps_for
@@ -488,19 +491,31 @@ def test_adaptive_springs_store_the_lattice_energy_of_a_homogeneous_strain(sweat
     ada = build_adaptive_cuboid(remesher, g, res.mesh, scene).arrays()
     assert abs(ada.mass.sum() - lat.mass.sum()) <= 1e-3 * lat.mass.sum()
 
-    def energy(a, strain):
-        x = a.x * strain
+    def deform(x, mode):
+        x = x.copy()
+        if mode == "wale":
+            x[:, 1] *= 1.01
+        elif mode == "around":
+            x[:, [0, 2]] *= 1.01
+        else:                                          # twist about the vertical
+            th = 0.01 * (x[:, 1] - 1.0) / 0.1
+            c, s = np.cos(th), np.sin(th)
+            x[:, 0], x[:, 2] = c * x[:, 0] + s * x[:, 2], -s * x[:, 0] + c * x[:, 2]
+        return x
+
+    def energy(a, mode):
+        x = deform(a.x, mode)
         ij = a.spring_ij
         s = np.isin(a.spring_kind, [SpringType.STRETCH_COURSE, SpringType.STRETCH_WALE, SpringType.SHEAR])
         d = np.linalg.norm(x[ij[s, 1]] - x[ij[s, 0]], axis=1) - a.spring_rest[s]
         return 0.5 * np.sum(a.spring_k[s] * d * d)
-    for strain in (np.array([1.0, 1.01, 1.0]), np.array([1.01, 1.0, 1.01])):   # up the wales, around
-        r = energy(ada, strain) / energy(lat, strain)
-        print(f"\nenergy adaptive / lattice under strain {strain}: {r:.3f}")
-        assert 0.5 < r < 2.0         # measured 1.56 up the wales, 1.08 around: not yet mesh independent
+    for mode in ("wale", "around", "twist"):
+        r = energy(ada, mode) / energy(lat, mode)
+        print(f"\nenergy adaptive / lattice, {mode}: {r:.3f}")
+        assert 0.85 < r < 1.17          # measured 0.996, 0.936, 1.153
     dt = stable_dt(ada.mass, ada.spring_ij, ada.spring_k, damping=scene.material.damping)
     dt0 = stable_dt(lat.mass, lat.spring_ij, lat.spring_k, damping=scene.material.damping)
     n, n0 = substeps_for(1 / 30, dt), substeps_for(1 / 30, dt0)
     print(f"substeps adaptive {n} vs lattice {n0}; particles {len(ada.x)} vs {len(lat.x)}, "
           f"springs {len(ada.spring_ij)} vs {len(lat.spring_ij)}")
-    assert 0 < n and len(ada.x) < 0.3 * len(lat.x)
+    assert 0 < n <= n0 and len(ada.x) < 0.3 * len(lat.x)        # measured 244 vs 255
