@@ -40,6 +40,9 @@ yarn_diameter = 0.004
 [render]
 width = 480
 height = 270
+
+[remesh]
+max_edge = 0.06   # at least one loop of this coarser gauge (0.038 m)
 """
 
 
