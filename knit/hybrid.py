@@ -110,6 +110,39 @@ class HybridLayers:
         self.base_labels = self.labels.copy()     # the division's labels, before promotions
         self.active = self.uses_layers()
 
+    def remap(self, transfer):
+        """Carry the layers onto a remeshed simulation (knit.adaptive): the
+        sim's model already refilled. transfer (V', V) sparse, each new vertex
+        a convex combination of the old: the dynamic data interpolated, each
+        label the heaviest old vertex's (the nearest in material space), the
+        one-ring and rest fields refilled in place (never re-created)."""
+        sim = self.sim
+        heavy = np.asarray(transfer.argmax(axis=1)).ravel()
+        base, labels = self.base_labels[heavy], self.labels[heavy]
+        for f in (self.dyn_G, self.dyn_D, self.dyn_D2):
+            a = f.to_numpy()
+            new = np.zeros_like(a)
+            new[:transfer.shape[0]] = transfer @ a[:self.V].astype(np.float64)
+            f.from_numpy(new)
+        self.V = int(transfer.shape[0])
+        self.offset, self.nbr = L.vertex_adjacency(sim.faces, self.V)
+        if self.V + 1 > self.vadj_offset.shape[0] or len(self.nbr) > self.vadj_nbr.shape[0]:
+            raise ValueError("remap: the new mesh exceeds the lattice's one-ring capacity")
+        off = np.full(self.vadj_offset.shape[0], self.offset[-1], np.int32)
+        off[:self.V + 1] = self.offset
+        self.vadj_offset.from_numpy(off)
+        nbr = np.zeros(self.vadj_nbr.shape[0], np.int32)
+        nbr[:len(self.nbr)] = self.nbr
+        self.vadj_nbr.from_numpy(nbr)
+        self.promoted_until = np.zeros(self.V, np.int64)
+        rest = np.zeros((self.rest_x.shape[0], 3), np.float32)
+        rest[:len(sim.rest_x)] = sim.rest_x
+        self.rest_x.from_numpy(rest)
+        self.x_drift.fill(0.0)
+        self.labels = np.full(self.V, -1, np.int8)    # every label counts as changed
+        self.base_labels = base.astype(np.int8)
+        self.set_labels(labels)
+
     def uses_layers(self) -> bool:
         """Whether frames need the hybrid path (else: plain full physics)."""
         return splits(self.ratios) or bool(np.any(self.labels != L.TIGHT))
@@ -169,9 +202,10 @@ class HybridLayers:
     # ---- dynamic data
     def dynamic_data(self):
         """(G, D) per vertex, m: the gap and the detail (mean + standard deviation)."""
-        G = self.dyn_G.to_numpy()
-        Dm = self.dyn_D.to_numpy().astype(np.float64)
-        var = np.maximum(self.dyn_D2.to_numpy() - Dm * Dm, 0.0)
+        V = self.V                                    # fields may be longer (remeshed)
+        G = self.dyn_G.to_numpy()[:V]
+        Dm = self.dyn_D.to_numpy()[:V].astype(np.float64)
+        var = np.maximum(self.dyn_D2.to_numpy()[:V] - Dm * Dm, 0.0)
         return G.astype(np.float64), Dm + np.sqrt(var)
 
     def sample(self, rate: float):

@@ -105,8 +105,10 @@ class KnitSim:
     """A garment on a moving mannequin. Build once; `step()` per frame."""
 
     def __init__(self, scene: Scene, clip: Clip | str | None = None, *, substeps: int | None = None,
-                 ratios=None, calibrate: bool = True):
+                 ratios=None, calibrate: bool = True, remesh: bool = False):
         self.scene = scene
+        self.mesh = None          # knit.adaptive.AdaptiveMesh once remeshed; None: the loop lattice
+        self.remesher = None
         self.avatar = Avatar(scene.mannequin)
         self.clip = clip if isinstance(clip, Clip) else load_clip(clip or scene.motion)
         self.garment: Garment = build_garment(scene, self.avatar)
@@ -147,11 +149,77 @@ class KnitSim:
             self.layers.divide(hysteresis=False)
         elif self.layers.active:
             self.layers.set_labels(self.layers.labels)
+        self._explicit_substeps = substeps or scene.simulation.substeps
+        # remesh=True moves the physics onto the adaptive mesh (start_remesh). Not
+        # yet from the scene's [remesh] enabled: the yarn and the renderer still
+        # draw from the lattice's vertex ids (issue 5, part 4 in the picture)
+        if remesh:
+            self.start_remesh()
+
+    # ---- adaptive remeshing (issue 5; knit.adaptive)
+    def start_remesh(self, progress: bool = True):
+        """Move the simulation from the loop lattice onto an adaptive mesh, at
+        start-up (after the calibration, the garment at rest): remesh, refill
+        the particle model in place (its fields were allocated for the
+        lattice, the largest mesh allowed), the stability bound and substeps
+        again, the layers' labels and dynamic data carried over, then reset."""
+        import os
+        import sys
+        from knit.adaptive import GarmentRemesher, build_adaptive_cuboid, params_from_scene
+        quiet = not progress or os.environ.get("KNITSIM_PROGRESS") == "0"
+        if not quiet:
+            print("remeshing the garment adaptively ...", end="", file=sys.stderr, flush=True)
+        t0 = time.perf_counter()
+        V = self.garment.vertex_count
+        self.remesher = GarmentRemesher(self.garment, params_from_scene(self.scene),
+                                        self.scene.material.areal_density)
+        x = self.model.positions()[:V].astype(np.float64)
+        v = self.model.velocities()[:V].astype(np.float64)
+        labels = self.layers.labels if self.layers is not None else None
+        res = self.remesher.first(x, v, labels)
+        builder = build_adaptive_cuboid(self.remesher, self.garment, res.mesh, self.scene)
+        arrays = builder.arrays()
+        if (len(arrays.x) > self.model.capacity_particles
+                or len(arrays.spring_ij) > self.model.capacity_springs):
+            raise ValueError("remesh: the adaptive mesh exceeds the lattice's capacity")
+        self.mesh, self.builder, self.remesh_result = res.mesh, builder, res
+        self.model.refill(builder)
+        self.rest_x = arrays.x.copy()
+        self._refresh_bound(arrays)
+        if self.layers is not None:
+            self.layers.remap(res.transfer)
+        self.remesh_ms = (time.perf_counter() - t0) * 1e3
+        self.reset()
+        if not quiet:
+            print(f" {V} -> {res.mesh.vertex_count} vertices, {self.substeps} substeps "
+                  f"({self.remesh_ms / 1e3:.1f} s)", file=sys.stderr)
+        return res
+
+    def _refresh_bound(self, arrays):
+        """dt bound and substeps of the model's springs (an explicit substep
+        count is kept)."""
+        lay = self.scene.layers
+        r = self.layers.ratios if self.layers is not None else lay.ratios
+        extra = (extra_stiffness(lay.self_collision_stiffness, SC_MAX_PAIRS)
+                 if lay.self_collision and r[2] > 0 else 0.0)
+        self.dt_bound = stable_dt(arrays.mass, arrays.spring_ij, arrays.spring_k,
+                                  damping=self.scene.material.damping, extra_k=extra)
+        self.substeps = self._explicit_substeps or substeps_for(
+            self.frame_dt, self.dt_bound, self.scene.simulation.safety)
+        self.dt = self.frame_dt / self.substeps
+        self.base_substeps = self.substeps
+        self.guard.halvings = self.guard.good_frames = 0
+
+    @property
+    def faces(self) -> np.ndarray:
+        """(F,3) the simulation mesh's triangles (outward): the adaptive mesh's
+        once remeshed, else the loop lattice's."""
+        return self.garment.faces if self.mesh is None else self.mesh.faces
 
     # ---- counts
     @property
     def vertex_count(self) -> int:
-        return self.garment.vertex_count
+        return self.garment.vertex_count if self.mesh is None else self.mesh.vertex_count
 
     @property
     def particle_count(self) -> int:
@@ -386,7 +454,12 @@ class KnitSim:
         mat.stretch_course, mat.stretch_wale, mat.shear = (
             s * m0.stretch_course, s * m0.stretch_wale, s * m0.shear)
         x, v = self.model.positions(), self.model.velocities()
-        self.builder = build_cuboid(self.garment, self.scene)
+        if self.remesher is None:
+            self.builder = build_cuboid(self.garment, self.scene)
+        else:
+            from knit.adaptive import build_adaptive_cuboid
+            self.remesher._moduli = self.remesher._mode_target = self.remesher._rates = None
+            self.builder = build_adaptive_cuboid(self.remesher, self.garment, self.mesh, self.scene)
         self.model.refill(self.builder)
         self.model.set_state(x=x, v=v)
         arrays = self.builder.arrays()
