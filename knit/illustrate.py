@@ -789,6 +789,64 @@ def fig_remesh(ctx: Context):
     return _finish(fig, "Fig. 6  Adaptive remeshing: split, flip and collapse (knit/remesh.py)")
 
 
+# ============================================================== Fig. 6b: the adaptive sweater
+
+def fig_adaptive(ctx: Context):
+    """Paper Fig. 6 on the real garment: the loop lattice and the mesh
+    knit.adaptive makes of it from the current shape, faces coloured by layer."""
+    plt = _plt()
+    from matplotlib.collections import PolyCollection
+    from matplotlib.patches import Patch
+    from knit.adaptive import GarmentRemesher, params_from_scene
+    from knit.layers import NAMES
+    from knit.render import LAYER_COLORS
+    sim = ctx.sim
+    V = sim.vertex_count
+    x = sim.model.positions().astype(np.float64)
+    remesher = GarmentRemesher(sim.garment, params_from_scene(sim.scene),
+                               sim.scene.material.areal_density)
+    labels = np.asarray(sim.layers.labels, np.int64)
+    res = remesher.first(x[:V], sim.model.velocities()[:V].astype(np.float64), labels)
+    T = res.transfer.tocsr()
+    outer = T @ x[V:]                                   # the adaptive mesh on the outer layer
+    # each new vertex takes the layer of the lattice vertex that weighs most in it
+    new_label = np.array([labels[T.indices[T.indptr[i]:T.indptr[i + 1]][
+        np.argmax(T.data[T.indptr[i]:T.indptr[i + 1]])]] for i in range(T.shape[0])])
+    F_new = np.asarray(res.mesh.faces, np.int64)
+    face_lab = lambda lab, F: np.array([np.bincount(lab[f], minlength=3).argmax() for f in F])
+    body = (sim.body_vertices(), sim.avatar.rest_mesh()[1], (0.8, 0.76, 0.7))
+    panels = (("(a) loop lattice, front", x[V:], sim.garment.faces, labels, 0.0),
+              ("(b) adaptive, front", outer, F_new, new_label, 0.0),
+              ("(c) adaptive, back", outer, F_new, new_label, 180.0))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.4))
+    for ax, (name, X, F, lab, yaw) in zip(axes, panels):
+        view = _view(yaw, 8.0)
+        _shaded_mesh(ax, [body, (X, F, 0.25 + 0.75 * LAYER_COLORS[face_lab(lab, F)])], view)
+        P = X @ view.T                                  # edges of the faces turned to the viewer
+        tri = P[F]
+        facing = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2] > 0
+        dense = len(F) > 8000            # hairlines: smoothed and light, or a dense mesh goes black
+        ax.add_collection(PolyCollection(tri[facing][:, :, :2], facecolors="none",
+                                         edgecolors=(0.1, 0.1, 0.12, 0.3 if dense else 0.45),
+                                         linewidths=0.3, antialiased=dense))
+        ax.set_title(f"{name}: {len(X)} vertices", fontsize=10)
+        ax.set_xticks([]), ax.set_yticks([])
+        ax.set_ylim(0.8, 1.5)
+    handles = [Patch(fc=0.25 + 0.75 * LAYER_COLORS[k], label=f"{NAMES[k]} (tension x "
+                     f"{remesher.params.layer_scale[k]:g})") for k in range(3)]
+    handles.append(Patch(fc=(0.8, 0.76, 0.7), label="body"))
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=9)
+    fig.text(0.5, 0.915, f"frame {sim.frame} of '{sim.clip.name}': {res.mesh.vertex_count} of {V} "
+             f"vertices ({res.mesh.vertex_count / V:.0%}); every edge F <= {max(res.max_F, res.max_F_locked):.2f}, "
+             f"smallest angle {res.min_angle_deg:.0f} deg; {res.splits} splits, {res.flips} flips, "
+             f"{res.collapses} collapses in {res.ms / 1e3:.1f} s.\nSeams (back, underarms, join "
+             "round) stay at the lattice: locked, shared by two charts", ha="center", va="top",
+             fontsize=9)
+    fig.subplots_adjust(bottom=0.1, top=0.8, wspace=0.05, left=0.01, right=0.99)
+    return _finish(fig, "Fig. 6b  The sweater's adaptive mesh (knit/adaptive.py): "
+                        "loose and curved refined, floating and smooth coarsened")
+
+
 # ============================================================== Fig. 7: layers
 
 def fig_layers(ctx: Context):
@@ -841,9 +899,10 @@ FIGURES = (
     ("fig4_rings", fig_rings),
     ("fig5_newton", fig_newton),
     ("fig6_remesh", fig_remesh),
+    ("fig6b_adaptive", fig_adaptive),
     ("fig7_layers", fig_layers),
 )
-NEEDS_TAICHI = {"fig7_layers"}
+NEEDS_TAICHI = {"fig6b_adaptive", "fig7_layers"}
 
 
 def save_figure(fig, path: Path, dpi: int = DPI) -> int:
