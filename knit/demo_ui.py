@@ -494,6 +494,10 @@ def lesson_caption(index: int, sim, yarn=None, width: int = 78) -> list[str]:
 def adaptive_caption(adaptive, sim) -> str:
     """The adaptive-mesh stage's figures: the mesh the remesher built from the
     garment's shape when the stage opened (LessonMesh), or how to see it."""
+    if getattr(sim, "mesh", None) is not None:          # the simulation itself is remeshed
+        n, V = sim.mesh.vertex_count, sim.garment.vertex_count
+        return (f"The simulation runs on this adaptive mesh (--remesh): {n} vertices for the "
+                f"loop lattice's {V} ({100 * n / V:.0f} %).")
     if adaptive is None:
         return "(The mesh is built when this stage opens.)"
     n, V = adaptive.vertex_count, sim.vertex_count
@@ -607,6 +611,8 @@ class ViewPainter:
 
     # ---- drawing
     def draw(self, view: str, camera_pos):
+        if view == "adaptive" and getattr(self.sim, "mesh", None) is not None:
+            view = "mesh"                      # remeshed already: the simulation's own mesh
         self.select(view, camera_pos)
         r, sim = self.r, self.sim
         self.note = ""
