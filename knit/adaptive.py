@@ -507,9 +507,10 @@ def mesh_report(mesh: AdaptiveMesh) -> list[str]:
 
 def params_from_scene(scene) -> RemeshParams:
     """RemeshParams of a scene's [remesh] section; the finest edge is one loop."""
+    from knit.config import remesh_max_edge
     r, g = scene.remesh, scene.gauge
     return RemeshParams(min_edge=float(np.hypot(g.wale_spacing, g.course_spacing)),
-                        max_edge=r.max_edge, refine_angle=r.refine_angle,
+                        max_edge=remesh_max_edge(scene), refine_angle=r.refine_angle,
                         velocity_weight=r.velocity_weight,
                         layer_scale=(1.0, r.floating_scale, r.loose_scale),
                         max_aspect=r.max_aspect, min_angle_deg=r.min_angle)
@@ -599,6 +600,82 @@ def embedded_positions(mesh: AdaptiveMesh, x: np.ndarray, emb: Embedding) -> np.
         fr = _face_frames(xc, c.faces)[emb.face[sel]]
         out[sel] = np.einsum("pk,pkd->pd", emb.bary[sel], xc[corners]) + np.einsum("pij,pj->pi", fr, emb.offset[sel])
     return out
+
+
+# ---------------------------------------------------------------- the yarn's bonding points
+
+def lattice_material_points(remesher: "GarmentRemesher", tri: np.ndarray,
+                            bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Material coordinates of points barycentric in loop-lattice triangles
+    (the yarn's bonding points, knit.loops): (chart (P,) int64, u (P,2) m),
+    each point in the reference chart that holds its triangle (a seam
+    vertex has one copy per side: the triangle's own chart corners are used)."""
+    tri = np.asarray(tri, np.int64)
+    key = lambda t: np.sort(t, axis=1) @ np.array([1, 1 << 21, 1 << 42], np.int64)
+    keys, where = [], []
+    for ci, c in enumerate(remesher.reference):
+        keys.append(key(c.vertex[c.faces]))
+        where.append(np.stack([np.full(len(c.faces), ci), np.arange(len(c.faces))], axis=1))
+    keys, where = np.concatenate(keys), np.concatenate(where)
+    order = np.argsort(keys, kind="stable")
+    k = key(tri)
+    pos = np.searchsorted(keys[order], k)
+    hit = order[np.minimum(pos, len(order) - 1)]
+    if np.any(keys[hit] != k):
+        raise ValueError("lattice_material_points: a point's triangle is in no chart")
+    chart, face = where[hit, 0], where[hit, 1]
+    u = np.zeros((len(tri), 2))
+    for ci, c in enumerate(remesher.reference):
+        sel = np.nonzero(chart == ci)[0]
+        corners = c.faces[face[sel]]                              # (p,3) local, lattice ids below
+        lid = c.vertex[corners]
+        for j in range(3):                                        # the local corner of tri[:, j]
+            local = corners[np.arange(len(sel)), np.argmax(lid == tri[sel, j:j + 1], axis=1)]
+            u[sel] += bary[sel, j:j + 1] * c.u[local]
+    return chart, u
+
+
+def layer_points(x2: np.ndarray, V: int, tri: np.ndarray, bary: np.ndarray, g: np.ndarray,
+                 offset: np.ndarray | None = None) -> np.ndarray:
+    """(P,3) m, numpy twin of ti_kernels.bonding.compute_bonding_points: points
+    barycentric in tri at thickness g between the layers of x2 (2V,3), plus
+    the offset in the face frame at that thickness."""
+    x2 = np.asarray(x2, np.float64)
+    gg = np.asarray(g, np.float64)[:, None, None]
+    q = (1.0 - gg) * x2[tri] + gg * x2[V + np.asarray(tri)]       # (P,3,3)
+    p = np.einsum("pk,pkd->pd", bary, q)
+    if offset is not None:
+        p += np.einsum("pij,pj->pi", _frames_of(q), offset)
+    return p
+
+
+def _frames_of(q: np.ndarray) -> np.ndarray:
+    """(P,3,3) columns (e1, e2, n) of triangles q (P,3,3), as the bonding kernel."""
+    e1 = q[:, 1] - q[:, 0]
+    n = np.cross(e1, q[:, 2] - q[:, 0])
+    e1 = e1 / np.maximum(np.linalg.norm(e1, axis=1, keepdims=True), 1e-300)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return np.stack([e1, np.cross(n, e1), n], axis=2)
+
+
+def embed_layer_points(mesh: AdaptiveMesh, x2: np.ndarray, chart: np.ndarray, u: np.ndarray,
+                       g: np.ndarray, points: np.ndarray):
+    """Re-embed points of material coordinates (chart, u) at thickness g in a
+    new mesh whose particles are x2 (2V,3): (tri (P,3) int64 vertex ids,
+    bary (P,3), offset (P,3) m in the face frame) such that layer_points
+    returns exactly `points` (P,3), where they are now: no point moves at a
+    remesh (issue 5, part 4); the offset then turns with its face."""
+    emb = embed(mesh, np.zeros((mesh.vertex_count, 3)), chart, u)
+    tri = np.zeros((len(chart), 3), np.int64)
+    for ci, c in enumerate(mesh.charts):
+        sel = np.nonzero(emb.chart == ci)[0]
+        tri[sel] = c.vertex[c.faces[emb.face[sel]]]
+    V = mesh.vertex_count
+    on = layer_points(x2, V, tri, emb.bary, g)
+    gg = np.asarray(g, np.float64)[:, None, None]
+    q = (1.0 - gg) * np.asarray(x2, np.float64)[tri] + gg * np.asarray(x2, np.float64)[V + tri]
+    offset = np.einsum("pji,pj->pi", _frames_of(q), np.asarray(points, np.float64) - on)
+    return tri, emb.bary, offset
 
 
 # ---------------------------------------------------------------- springs on an adaptive mesh

@@ -606,7 +606,9 @@ class ViewPainter:
         from ti_kernels import render_buffers as rb
         if self._layer_staging is None:
             self._layer_staging = ti.Vector.field(3, ti.f32, shape=self.n_garment)
-        self._layer_staging.from_numpy(np.asarray(col, np.float32))
+        full = np.full((self.n_garment, 3), 0.6, np.float32)     # slots past the mesh's: unused
+        full[:len(col)] = col                                     # (an adaptive mesh has fewer)
+        self._layer_staging.from_numpy(full)
         rb.copy_positions(self._layer_staging, 0, self.n_garment, self.n_body, self.r.colors)
 
     # ---- drawing
@@ -643,10 +645,8 @@ class ViewPainter:
         elif view == "body":
             s.mesh(r.verts, index_count=nb, **common)
         elif view == "bonding":                # the yarn's bonding points, without the tubes
-            from ti_kernels.bonding import compute_bonding_points
             y = r.yarn
-            compute_bonding_points(sim.model.x, y.bp_tri, y.bp_bary, y.bp_g, y.n_bp,
-                                   y.n_vertices, y.bp)
+            y.compute_points(sim.model.x)
             s.mesh(r.verts, index_count=nb, **common)
             s.particles(y.bp, radius=0.45 * sim.scene.gauge.yarn_diameter, color=(0.1, 0.35, 0.8),
                         index_count=y.n_bp)

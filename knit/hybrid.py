@@ -78,15 +78,15 @@ class HybridLayers:
         self.x_tmp = ti.Vector.field(3, ti.f32, shape=n)
         self.x_drift = ti.Vector.field(3, ti.f32, shape=n)
         self.ref_len = ti.field(ti.f32, shape=e)
-        V = max(self.V, 1)
+        V = max(n // 2, 1)              # vertices the model can hold (an adaptive mesh's capacity)
         self.dyn_G = ti.field(ti.f32, shape=V)
         self.dyn_D = ti.field(ti.f32, shape=V)
         self.dyn_D2 = ti.field(ti.f32, shape=V)
         self.offset, self.nbr = L.vertex_adjacency(g.faces, self.V)
-        self.vadj_offset = ti.field(ti.i32, shape=self.V + 1)
-        self.vadj_nbr = ti.field(ti.i32, shape=max(len(self.nbr), 1))
-        self.vadj_offset.from_numpy(self.offset)
-        self.vadj_nbr.from_numpy(np.pad(self.nbr, (0, max(len(self.nbr), 1) - len(self.nbr))))
+        self.vadj_offset = ti.field(ti.i32, shape=V + 1)
+        self.vadj_nbr = ti.field(ti.i32, shape=max(len(self.nbr) * V // max(self.V, 1), 1))
+        self.vadj_offset.from_numpy(np.pad(self.offset, (0, V + 1 - len(self.offset)), mode="edge"))
+        self.vadj_nbr.from_numpy(np.pad(self.nbr, (0, self.vadj_nbr.shape[0] - len(self.nbr))))
         self.version = 0
         self.promote = True                              # issue 8 part 2 (tests turn it off)
         self.promoted_until = np.zeros(self.V, np.int64)  # frame a promotion ends; 0: none
@@ -291,12 +291,12 @@ class HybridLayers:
                 sim.step()
                 self.sample(1.0 / (k + 1))
             self.active = was
-            G, D, D2 = (f.to_numpy() for f in (self.dyn_G, self.dyn_D, self.dyn_D2))
+            G, D, D2 = (f.to_numpy()[:self.V] for f in (self.dyn_G, self.dyn_D, self.dyn_D2))
             self.calibration_path = L.save_calibration(key, G, D, D2)
             sim.reset()
         else:
             for f, a in zip((self.dyn_G, self.dyn_D, self.dyn_D2), cached):
-                f.from_numpy(a)
+                f.from_numpy(np.pad(np.asarray(a, np.float32), (0, f.shape[0] - len(a))))
             self.calibration_path = L.cache_dir() / f"calibration-{key}.npz"
 
     # ---- per frame (called by KnitSim.step)

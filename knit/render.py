@@ -36,21 +36,28 @@ class Renderer:
       verts   (Vb + Vg [+ yarn],) vec3 f32 m   body first, then garment, then yarn
       normals, colors (same,) vec3 f32
       indices (3 (Fb + Fg) [+ yarn],) i32     flat, absolute vertex ids
+    Vg and Fg are the garment's capacity (the loop lattice's, with some
+    headroom when the simulation remeshes, knit.sim.REMESH_HEADROOM): on an adaptive
+    mesh (`set_mesh`) the first Vg' <= Vg slots hold its vertices and the
+    faces past its Fg' <= Fg are degenerate placeholders.
     """
 
     def __init__(self, cfg: Render, body_faces: np.ndarray, n_body: int,
                  garment_faces: np.ndarray, n_garment: int, garment_colors: np.ndarray,
                  size: tuple[int, int] | None = None, show_window: bool = False,
-                 title: str = "knitsim", view: str = "surface", yarn=None):
+                 title: str = "knitsim", view: str = "surface", yarn=None,
+                 face_capacity: int | None = None):
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}")
         self.cfg, self.view, self.yarn = cfg, view, yarn
         self.size = size or (cfg.width, cfg.height)
-        self.n_body, self.n_garment = n_body, n_garment
+        self.n_body, self.n_garment = n_body, n_garment      # garment: the slots' capacity
+        self.garment_vertices = n_garment                    # the simulation mesh's vertices now
+        self.garment_face_capacity = max(len(garment_faces), face_capacity or 0)
         self.body_faces = body_faces.astype(np.int32)
         self.garment_faces = garment_faces.astype(np.int32) + n_body
         n = n_body + n_garment
-        self.n_prefix_faces = len(self.body_faces) + len(self.garment_faces)
+        self.n_prefix_faces = len(self.body_faces) + self.garment_face_capacity
         if yarn is not None:
             if yarn.vertex_offset != n or yarn.index_offset != 3 * self.n_prefix_faces:
                 raise ValueError("yarn geometry must reserve the body and surface slots")
@@ -80,16 +87,28 @@ class Renderer:
         n = self.n_body + self.n_garment
         col = np.empty((n, 3), np.float32)
         col[:self.n_body] = self.cfg.body_color
-        col[self.n_body:] = garment_colors
+        col[self.n_body:] = self.cfg.garment_color
+        col[self.n_body:self.n_body + len(garment_colors)] = garment_colors
         self._color_staging.from_numpy(col)
         rb.copy_vectors(self._color_staging, n, self.colors)
 
     def set_surface_faces(self, keep: np.ndarray):
         """Draw only the garment triangles where keep (F,) is true; the others
         become degenerate placeholders so the buffer layout stays fixed."""
-        g = np.where(keep[:, None], self.garment_faces, 0)
+        g = np.zeros((self.garment_face_capacity, 3), np.int32)
+        g[:len(self.garment_faces)] = np.where(keep[:, None], self.garment_faces, 0)
         self._prefix_idx.from_numpy(np.concatenate([self.body_faces, g]).reshape(-1))
         rb.copy_ints(self._prefix_idx, 3 * self.n_prefix_faces, self.indices)
+
+    def set_mesh(self, faces: np.ndarray, n_vertices: int, garment_colors: np.ndarray):
+        """Draw the garment surface from a new simulation mesh (a remesh): its
+        faces (F',3) and vertex count within the lattice's capacity, colours (V',3)."""
+        if n_vertices > self.n_garment or len(faces) > self.garment_face_capacity:
+            raise ValueError("set_mesh: the mesh exceeds the renderer's garment capacity")
+        self.garment_vertices = int(n_vertices)
+        self.garment_faces = np.asarray(faces, np.int32) + self.n_body
+        self.set_garment_colors(garment_colors)
+        self.set_surface_faces(np.ones(len(faces), bool))
 
     @property
     def surface_layer(self) -> int:
@@ -101,8 +120,8 @@ class Renderer:
         from the particle field x (inner layer, then outer)."""
         self._body_field.from_numpy(np.asarray(body_vertices, dtype=np.float32))
         rb.copy_positions(self._body_field, 0, self.n_body, 0, self.verts)
-        rb.copy_positions(particles_x, self.surface_layer * self.n_garment, self.n_garment,
-                          self.n_body, self.verts)
+        Vg = self.garment_vertices
+        rb.copy_positions(particles_x, self.surface_layer * Vg, Vg, self.n_body, self.verts)
         n = self.n_body + self.n_garment
         rb.clear_normals(n, self.normals)
         rb.accumulate_normals_range(self.verts, self.indices, self.n_prefix_faces, self.normals)

@@ -12,9 +12,15 @@ from knit.sim import KnitSim
 
 def garment_colors(sim: KnitSim, base) -> np.ndarray:
     """Per-vertex garment colour: the yarn colour, every other course a shade
-    darker so the knitted courses read at a distance. (V,3) float32."""
+    darker so the knitted courses read at a distance. (V,3) float32 (on an
+    adaptive mesh each vertex takes the course of the nearest lattice vertex
+    at rest)."""
     base = np.asarray(base, np.float32)
-    shade = np.where(sim.garment.course % 2 == 0, 1.0, 0.86).astype(np.float32)
+    course = sim.garment.course
+    if sim.mesh is not None:
+        from scipy.spatial import cKDTree
+        course = course[cKDTree(sim.garment.vertices).query(sim.mesh.X)[1]]
+    shade = np.where(course % 2 == 0, 1.0, 0.86).astype(np.float32)
     return base[None, :] * shade[:, None]
 
 
@@ -25,19 +31,28 @@ class Session:
     """A simulation, its yarn geometry (unless the view is `surface`) and a renderer."""
 
     def __init__(self, scene: Scene, clip, *, size, show_window: bool, substeps=None,
-                 view: str = "both", chart=None, yarn_budget: int = DEFAULT_YARN_BUDGET):
-        self.sim = KnitSim(scene, clip, substeps=substeps)
+                 view: str = "both", chart=None, yarn_budget: int = DEFAULT_YARN_BUDGET,
+                 remesh: bool = False):
+        self.sim = KnitSim(scene, clip, substeps=substeps, remesh=remesh)
         self.scene, self.yarn_budget = scene, yarn_budget
+        self.vertex_capacity = self.sim.model.capacity_particles // 2   # the garment's slots
+        # `mesh`: the simulation mesh's edges, drawn by knit.demo_ui.ViewPainter
+        self.paint_view, self._painter = (view, None) if view == "mesh" else (None, None)
+        view = "surface" if view == "mesh" else view
         body_V, body_F = self.sim.avatar.rest_mesh()
         g = self.sim.garment
         self.yarn = None
         self.chart_name = chart.name if chart is not None else scene.pattern
         if view not in ("surface", "layers"):
             self.yarn = self._yarn(chart)
-        self.renderer = Renderer(scene.render, body_F, len(body_V), g.faces, g.vertex_count,
+        self.renderer = Renderer(scene.render, body_F, len(body_V), g.faces, self.vertex_capacity,
                                  garment_colors(self.sim, scene.render.garment_color),
                                  size=size, show_window=show_window,
-                                 title=f"knitsim - {scene.name}", view=view, yarn=self.yarn)
+                                 title=f"knitsim - {scene.name}", view=view, yarn=self.yarn,
+                                 face_capacity=self.sim.face_capacity)
+        self.sim.remesh_hooks.append(self._remeshed)
+        if self.sim.mesh is not None:       # remeshed at start-up: the yarn from the lattice at rest
+            self._remeshed(self.sim, self.sim.lattice_rest_x)
         self._render_ms = 0.0
         self._rendered = 0
         self._layers_drawn = None      # the layers' version the layers view's colours show
@@ -54,8 +69,8 @@ class Session:
         chart = chart if chart is not None else pattern_chart(self.scene.pattern)
         return YarnGeometry(g, chart, self.scene.gauge, budget_triangles=self.yarn_budget,
                             base_color=self.scene.render.garment_color,
-                            vertex_offset=len(body_V) + g.vertex_count,
-                            index_offset=3 * (len(body_F) + len(g.faces)))
+                            vertex_offset=len(body_V) + self.vertex_capacity,
+                            index_offset=3 * (len(body_F) + self.sim.face_capacity))
 
     def attach_yarn(self, pattern: str | None = None):
         """Knit the garment from another chart (a name in assets/patterns/; default
@@ -76,6 +91,22 @@ class Session:
         r.colors.from_numpy(full)
         r.set_surface_faces(np.ones(len(r.garment_faces), bool))
         self.chart_name = pattern or self.scene.pattern
+        self._reembed(yarn)
+
+    def _reembed(self, yarn):
+        """A yarn built on the lattice, the sim on an adaptive mesh: embed it
+        there from the lattice at rest (the chart's points, knit.loops)."""
+        if self.sim.mesh is not None:
+            yarn.remesh(self.sim.remesher, self.sim.mesh, self.sim.rest_x, self.sim.lattice_rest_x)
+
+    def _remeshed(self, sim, x_old):
+        """The sim remeshed (knit.sim.KnitSim.remesh_now): the yarn re-embedded
+        where it was in x_old, the renderer on the new faces."""
+        if self.yarn is not None:
+            self.yarn.remesh(sim.remesher, sim.mesh, sim.model.positions(), x_old)
+        self.renderer.set_mesh(sim.faces, sim.vertex_count,
+                               garment_colors(sim, self.scene.render.garment_color))
+        self._layers_drawn = None
 
     def advance(self):
         t0 = time.perf_counter()
@@ -112,9 +143,14 @@ class Session:
         t0 = time.perf_counter()
         self._layer_colors()
         cam = self.renderer.camera.curr_position
-        self.renderer.update(self.sim.body_vertices(), self.sim.model.x,
-                             camera_pos=(float(cam[0]), float(cam[1]), float(cam[2])))
-        self.renderer.draw()
+        cam = (float(cam[0]), float(cam[1]), float(cam[2]))
+        if self.paint_view is not None:
+            from knit.demo_ui import ViewPainter
+            self._painter = self._painter or ViewPainter(self)
+            self._painter.draw(self.paint_view, cam)
+        else:
+            self.renderer.update(self.sim.body_vertices(), self.sim.model.x, camera_pos=cam)
+            self.renderer.draw()
         self._render_ms += (time.perf_counter() - t0) * 1e3
         self._rendered += 1
 
@@ -134,7 +170,7 @@ class Session:
         With `screenshot`, the last frame drawn is saved there as PNG; with
         `log_json`, the per-frame record is written there on exit."""
         from knit.demo_ui import LiveDemo
-        demo = LiveDemo(self, view=view or self.renderer.view, log_json=log_json,
+        demo = LiveDemo(self, view=view or self.paint_view or self.renderer.view, log_json=log_json,
                         screenshot=screenshot)
         demo.run(max_frames)
         return demo

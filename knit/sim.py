@@ -34,6 +34,10 @@ from ti_kernels.garment_step import garment_substeps, hybrid_substeps
 from ti_kernels.self_collision import extra_stiffness
 
 UNROLL = 4   # substeps per kernel launch
+# With remeshing, every field is allocated for this many times the loop
+# lattice's particles, springs and faces: the finest edge is one loop, but a
+# refined fold or a split seam can ask for a little more than the lattice.
+REMESH_HEADROOM = 1.3
 
 
 def smoothstep(x: float) -> float:
@@ -49,13 +53,24 @@ class StageTimes:
     near_rigid: float = 0.0       # guides and the floating layer's solve
     layers: float = 0.0           # dynamic data and re-division
     guard: float = 0.0            # snapshot and health check
+    remesh: float = 0.0           # the scheduled remeshes between frames (knit.adaptive)
+    remeshes: int = 0
     frames: int = 0
 
     def per_frame(self) -> dict:
         n = max(self.frames, 1)
         return {"pose": self.pose / n, "physics": self.physics / n,
                 "near_rigid": self.near_rigid / n, "layers": self.layers / n,
-                "guard": self.guard / n}
+                "guard": self.guard / n, "remesh": self.remesh / n}
+
+    def frame_ms(self) -> float:
+        """Average ms of a frame, remeshes included."""
+        return sum(self.per_frame().values())
+
+    def remesh_share(self) -> float:
+        """Share of the frame time spent remeshing, on average."""
+        total = self.frame_ms() * max(self.frames, 1)
+        return self.remesh / total if total > 0 else 0.0
 
 
 class Proxy:
@@ -109,12 +124,17 @@ class KnitSim:
         self.scene = scene
         self.mesh = None          # knit.adaptive.AdaptiveMesh once remeshed; None: the loop lattice
         self.remesher = None
+        self.remesh_hooks = []    # f(sim, x_old (2V_old,3)) after each remesh (yarn, renderer)
+        self.next_remesh = None   # frame of the next scheduled remesh; None: no schedule
         self.avatar = Avatar(scene.mannequin)
         self.clip = clip if isinstance(clip, Clip) else load_clip(clip or scene.motion)
         self.garment: Garment = build_garment(scene, self.avatar)
         self.builder = build_cuboid(self.garment, scene)
         arrays = self.builder.arrays()
-        self.model = ParticleModel(arrays.x.shape[0], len(arrays.spring_ij))
+        head = REMESH_HEADROOM if remesh else 1.0
+        self.model = ParticleModel(2 * int(head * self.garment.vertex_count),
+                                   int(head * len(arrays.spring_ij)))
+        self.face_capacity = int(head * len(self.garment.faces))     # the renderer's garment slots
         self.model.refill(self.builder)
         self.rest_x = arrays.x.copy()
         self.frame_dt = 1.0 / scene.simulation.fps
@@ -150,9 +170,9 @@ class KnitSim:
         elif self.layers.active:
             self.layers.set_labels(self.layers.labels)
         self._explicit_substeps = substeps or scene.simulation.substeps
-        # remesh=True moves the physics onto the adaptive mesh (start_remesh). Not
-        # yet from the scene's [remesh] enabled: the yarn and the renderer still
-        # draw from the lattice's vertex ids (issue 5, part 4 in the picture)
+        # remesh=True moves the physics onto the adaptive mesh (start_remesh) and
+        # remeshes every [remesh] every frames; the command line passes the
+        # scene's [remesh] enabled (or --remesh) here
         if remesh:
             self.start_remesh()
 
@@ -176,6 +196,8 @@ class KnitSim:
         x = self.model.positions()[:V].astype(np.float64)
         v = self.model.velocities()[:V].astype(np.float64)
         labels = self.layers.labels if self.layers is not None else None
+        self.lattice_rest_x = self.rest_x.copy()        # (2V,3) m: where the yarn is first embedded
+        self.lattice_mass = float(np.sum(self.builder.arrays().mass))
         res = self.remesher.first(x, v, labels)
         builder = build_adaptive_cuboid(self.remesher, self.garment, res.mesh, self.scene)
         arrays = builder.arrays()
@@ -190,10 +212,66 @@ class KnitSim:
             self.layers.remap(res.transfer)
         self.remesh_ms = (time.perf_counter() - t0) * 1e3
         self.reset()
+        self.next_remesh = self.scene.simulation.settle_frames + max(self.scene.remesh.every, 1)
         if not quiet:
             print(f" {V} -> {res.mesh.vertex_count} vertices, {self.substeps} substeps "
                   f"({self.remesh_ms / 1e3:.1f} s)", file=sys.stderr)
         return res
+
+    def remesh_now(self):
+        """Remesh between frames from the current state (issue 5, part 5): the
+        inner layer's shape and velocity drive the tension field; both layers
+        are carried by the transfer (a new vertex's inner position the
+        remesher's curvature-corrected one, its thickness vector and both
+        velocities interpolated); the model refilled in place, the bound and
+        substeps again, the layers remapped, then the hooks (the yarn
+        re-embedded where it was, the renderer's faces)."""
+        from knit.adaptive import build_adaptive_cuboid
+        t0 = time.perf_counter()
+        V = self.vertex_count
+        x_old, v_old = self.model.positions().astype(np.float64), self.model.velocities().astype(np.float64)
+        labels = self.layers.labels if self.layers is not None else None
+        res = self.remesher.remesh(self.mesh, x_old[:V], v_old[:V], labels)
+        T = res.transfer
+        builder = build_adaptive_cuboid(self.remesher, self.garment, res.mesh, self.scene)
+        arrays = builder.arrays()
+        if (len(arrays.x) > self.model.capacity_particles
+                or len(arrays.spring_ij) > self.model.capacity_springs
+                or len(res.mesh.faces) > self.face_capacity):
+            self.last_remesh_ms = (time.perf_counter() - t0) * 1e3   # beyond capacity: keep this mesh
+            self.times.remesh += self.last_remesh_ms
+            return None
+        self.mesh, self.builder, self.remesh_result = res.mesh, builder, res
+        self.model.refill(builder)
+        self.rest_x = arrays.x.copy()
+        x = np.concatenate([res.x, res.x + T @ (x_old[V:2 * V] - x_old[:V])])
+        v = np.concatenate([T @ v_old[:V], T @ v_old[V:2 * V]])
+        self.model.set_state(x=x, v=v)
+        halvings = self.guard.halvings
+        self._refresh_bound(arrays)
+        if halvings:                            # a halved step stays halved for its cooldown
+            self.guard.halvings = halvings
+            self._set_substeps(self.base_substeps << halvings)
+        if self.layers is not None:
+            self.layers.remap(T)
+        for hook in self.remesh_hooks:
+            hook(self, x_old)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.times.remesh += ms
+        self.times.remeshes += 1
+        self.last_remesh_ms = ms
+        return res
+
+    def _schedule_remesh(self):
+        """Every [remesh] every frames, the interval stretched so that the
+        remeshes stay within max_share of the frame time on average."""
+        if self.next_remesh is None or self.frame < self.next_remesh:
+            return
+        self.remesh_now()
+        r, t = self.scene.remesh, self.times
+        frame_ms = (t.frame_ms() * t.frames - t.remesh) / max(t.frames, 1)    # without remeshes
+        need = self.last_remesh_ms * (1.0 - r.max_share) / (r.max_share * max(frame_ms, 1e-3))
+        self.next_remesh = self.frame + max(r.every, int(math.ceil(need)))
 
     def _refresh_bound(self, arrays):
         """dt bound and substeps of the model's springs (an explicit substep
@@ -343,6 +421,7 @@ class KnitSim:
         self.times.guard += t_guard * 1e3
         self.times.layers += (t5 - t4) * 1e3
         self.times.frames += 1
+        self._schedule_remesh()
 
     def _set_substeps(self, substeps: int):
         self.substeps = int(substeps)
@@ -440,7 +519,23 @@ class KnitSim:
                 "particles": int(self.particle_count), "springs": int(self.spring_count),
                 "dt": float(self.dt), "substeps": int(self.substeps),
                 "bones": int(self.avatar.bone_count),
-                "ratios": list(self.layers.ratios), "layers": self.layers.counts()}
+                "ratios": list(self.layers.ratios), "layers": self.layers.counts(),
+                **({"remesh": self.remesh_record()} if self.mesh is not None else {})}
+
+    def remesh_record(self) -> dict:
+        """The adaptive mesh now against the loop lattice (info --json --remesh):
+        the last remesh's quality, the start-up remesh's ms, and the scheduled
+        remeshes so far (count, average ms, share of the frame time)."""
+        res, t = self.remesh_result, self.times
+        m1 = float(np.sum(self.builder.arrays().mass))
+        return {"vertices_uniform": int(self.garment.vertex_count),
+                "vertices_adaptive": int(self.vertex_count),
+                "max_F": float(max(res.max_F, res.max_F_locked)),
+                "min_angle_deg": float(res.min_angle_deg),
+                "mass_change_rel": (m1 - self.lattice_mass) / self.lattice_mass,
+                "ms": float(self.remesh_ms), "substeps": int(self.substeps),
+                "remeshes": int(t.remeshes), "remesh_ms_avg": t.remesh / max(t.remeshes, 1),
+                "share": float(t.remesh_share())}
 
     def set_stiffness_scale(self, s: float):
         """Scale the stretch and shear stiffness to `s` times the scene's (the

@@ -57,6 +57,8 @@ class YarnGeometry:
       indices  (I0 + 3 budget,) i32        flat triangle list, absolute vertex ids
       bp       (B + 3Y,) vec3 f32 m        bonding points, padded per yarn (`padded_layout`)
       bp_tri (B + 3Y,) ivec3, bp_bary (B + 3Y,) vec3 f32, bp_g (B + 3Y,) f32   their weights
+      bp_off (B + 3Y,) vec3 f32 m          offset in the face frame (zero on the loop
+                                           lattice; set by `remesh`, knit.adaptive)
       loop_p0, loop_nseg, loop_next, loop_npts (L,) i32   first padded point,
                                            spline segments, next loop's first point, points
       loop_phi (L,) f32 rad                twist spread along each loop (see build_tubes)
@@ -112,6 +114,10 @@ class YarnGeometry:
         self.bp_tri = ti.Vector.field(3, ti.i32, shape=self.n_bp)
         self.bp_bary = _vfield(self.n_bp)
         self.bp_g = ti.field(ti.f32, shape=self.n_bp)
+        self.bp_off = _vfield(self.n_bp)                   # zero until a remesh
+        self._src = src
+        self._material = None                              # (chart, u) once remeshed
+        self._embedding = None                             # (tri, bary, offset) unpadded, once remeshed
         self.bp_tri.from_numpy(pl.bp_tri[src].astype(np.int32))
         self.bp_bary.from_numpy(pl.bp_bary[src].astype(np.float32))
         self.bp_g.from_numpy(pl.bp_g[src].astype(np.float32))
@@ -185,8 +191,7 @@ class YarnGeometry:
         x_field) and rebuild the index and colour buffers."""
         if x_field is not None:
             self._x = x_field
-            compute_bonding_points(x_field, self.bp_tri, self.bp_bary, self.bp_g, self.n_bp,
-                                   self.n_vertices, self.bp)
+            self.compute_points(x_field)
         centres = normals = None
         if camera_pos is not None:
             tk.loop_centres(self.bp, self._x, self.bp_tri, self.bp_bary, self.n_vertices,
@@ -225,11 +230,38 @@ class YarnGeometry:
                                 self.n_draw, 0, self.colors)
 
     # ---------------------------------------------------------------- per frame
+    def compute_points(self, x_field):
+        """The bonding points `bp` from the particles x (2V,) vec3 (no tubes)."""
+        compute_bonding_points(x_field, self.bp_tri, self.bp_bary, self.bp_g, self.bp_off,
+                               self.n_bp, self.n_vertices, self.bp)
+
+    def remesh(self, remesher, mesh, x_new: np.ndarray, x_old: np.ndarray):
+        """Re-embed every bonding point in a new adaptive mesh (issue 5, part 4):
+        its material coordinates (from the loop lattice, once) located in the
+        new charts, with the offset in the face frame that keeps it where it
+        was in the old particles x_old (2V_old,3): no point moves at a
+        remesh. x_new (2V,3) are the new mesh's particles; the fields are
+        rewritten in place."""
+        from knit.adaptive import embed_layer_points, lattice_material_points, layer_points
+        pl = self.placement
+        g = pl.bp_g.astype(np.float64)
+        if self._material is None:
+            tri0, bary0 = pl.bp_tri.astype(np.int64), pl.bp_bary.astype(np.float64)
+            self._material = lattice_material_points(remesher, tri0, bary0)
+            self._embedding = (tri0, bary0, np.zeros((pl.bp_count, 3)))
+        points = layer_points(x_old, self.n_vertices, *self._embedding[:2], g, self._embedding[2])
+        self._embedding = embed_layer_points(mesh, x_new, *self._material, g, points)
+        tri, bary, off = self._embedding
+        self.n_vertices = int(mesh.vertex_count)
+        self.bp_tri.from_numpy(tri[self._src].astype(np.int32))
+        self.bp_bary.from_numpy(bary[self._src].astype(np.float32))
+        self.bp_off.from_numpy(off[self._src].astype(np.float32))
+        self._levels_set = False                    # loops' cells changed: choose again
+
     def update(self, x_field, camera_pos=None):
         """Bonding points from the particles x (2V,) vec3, then the tubes."""
         self._x = x_field
-        compute_bonding_points(x_field, self.bp_tri, self.bp_bary, self.bp_g, self.n_bp,
-                               self.n_vertices, self.bp)
+        self.compute_points(x_field)
         if self._needs_relevel(camera_pos):
             self.relevel(camera_pos)
         self._frames_since += 1
@@ -266,9 +298,10 @@ class YarnGeometry:
         pl = self.placement
         drawn = np.nonzero(self.level_of_loop >= 0)[0]
         cov = np.zeros(self.n_vertices, bool)
+        tri = pl.bp_tri if self._embedding is None else self._embedding[0]
         if len(drawn):
             bps = np.concatenate([np.arange(pl.loop_start[l], pl.loop_start[l + 1]) for l in drawn])
-            cov[pl.bp_tri[bps].ravel()] = True
+            cov[tri[bps].ravel()] = True
         return cov
 
     def bonding_points_numpy(self) -> np.ndarray:

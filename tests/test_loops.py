@@ -167,11 +167,12 @@ def _kernel_points(x_np, pl, n_vertices):
     tri = ti.Vector.field(3, ti.i32, shape=B)
     bary = ti.Vector.field(3, ti.f32, shape=B)
     g = ti.field(ti.f32, shape=B)
+    off = ti.Vector.field(3, ti.f32, shape=B)      # zero: the lattice's points have no offset
     bp = ti.Vector.field(3, ti.f32, shape=B)
     tri.from_numpy(pl.bp_tri)
     bary.from_numpy(pl.bp_bary)
     g.from_numpy(pl.bp_g)
-    compute_bonding_points(x, tri, bary, g, B, n_vertices, bp)
+    compute_bonding_points(x, tri, bary, g, off, B, n_vertices, bp)
     return bp.to_numpy()
 
 

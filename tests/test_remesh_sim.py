@@ -69,3 +69,91 @@ def test_remeshed_garment_simulates(remeshed):
     assert sim.guard.recoveries == 0
     assert sim.penetration() <= sim.scene.simulation.collision_margin + 2e-3
     assert sim.info()["vertices"] == sim.vertex_count
+
+
+# ---------------------------------------------------------------- the yarn and the picture (issue 5, parts 4, 5)
+
+@pytest.fixture(scope="module")
+def session(ti_cpu):
+    """A remeshed preview session with its yarn, headless and small."""
+    from knit.config import load_scene
+    from knit.session import Session
+    scene = load_scene(PREVIEW)
+    scene.remesh.every = 2
+    s = Session(scene, "walk", size=(160, 120), show_window=False, view="both", remesh=True)
+    yield s
+    s.close()
+
+
+def _lattice_yarn_at_rest(sim, yarn):
+    from knit.adaptive import layer_points
+    pl = yarn.placement
+    return layer_points(sim.lattice_rest_x, sim.garment.vertex_count, pl.bp_tri,
+                        pl.bp_bary.astype(np.float64), pl.bp_g)
+
+
+def test_yarn_follows_the_remesh_and_no_point_jumps(session):
+    """The yarn's bonding points re-embedded in every new mesh (material
+    coordinates located in its charts, an offset in the face frame): at the
+    start-up remesh they are where the lattice put them at rest, and at a
+    remesh of the running garment no point moves more than 0.5 mm (issue 5,
+    part 4); the yarn's fields are rewritten in place."""
+    sim, yarn = session.sim, session.yarn
+    fields = tuple(id(f) for f in (yarn.bp_tri, yarn.bp_bary, yarn.bp_off, yarn.bp))
+    yarn.compute_points(sim.model.x)
+    assert np.abs(yarn.bonding_points_numpy() - _lattice_yarn_at_rest(sim, yarn)).max() <= 0.5e-3
+    for _ in range(6):
+        session.advance()
+    yarn.compute_points(sim.model.x)
+    before = yarn.bonding_points_numpy()
+    V0 = sim.vertex_count
+    assert sim.remesh_now() is not None
+    yarn.compute_points(sim.model.x)
+    jump = np.linalg.norm(yarn.bonding_points_numpy() - before, axis=1).max()
+    assert jump <= 0.5e-3
+    assert yarn.n_vertices == sim.vertex_count and yarn.bp_tri.to_numpy().max() < sim.vertex_count
+    assert tuple(id(f) for f in (yarn.bp_tri, yarn.bp_bary, yarn.bp_off, yarn.bp)) == fields
+    print(f"\nremesh at frame {sim.frame}: {V0} -> {sim.vertex_count} vertices, the largest "
+          f"yarn jump {jump * 1e3:.4f} mm")
+
+
+def test_renderer_draws_the_current_mesh(session):
+    """The garment surface's slots hold the simulation mesh now: its faces
+    (the rest degenerate), its vertex count; the yarn's buffers stay behind them."""
+    sim, r = session.sim, session.renderer
+    assert r.garment_vertices == sim.vertex_count
+    assert np.array_equal(r.garment_faces - r.n_body, sim.faces)
+    idx = r.indices.to_numpy()[:3 * r.n_prefix_faces].reshape(-1, 3)
+    g = idx[len(r.body_faces):]
+    assert np.array_equal(g[:len(sim.faces)], sim.faces + r.n_body)
+    assert not np.any(g[len(sim.faces):])
+    img = session.render_frame()
+    garment = np.abs(img.astype(int) - np.array(sim.scene.render.garment_color) * 255).sum(axis=2) < 90
+    assert garment.mean() > 0.02                       # the sweater is drawn
+
+
+def test_remesh_schedule_keeps_its_share(session):
+    """Remeshes between frames every [remesh] every frames from the current
+    state, the interval stretched so that they stay within max_share of the
+    frame time on average; sim.times and info record them."""
+    sim = session.sim
+    sc = sim.scene
+    n0 = sim.times.remeshes
+    while sim.times.remeshes == n0:                   # the first scheduled remesh
+        assert sim.frame <= sc.simulation.settle_frames + 2 * sc.remesh.every
+        session.advance()
+    t, r = sim.times, sc.remesh
+    assert sim.frame >= sc.simulation.settle_frames + r.every
+    assert t.per_frame()["remesh"] > 0 and 0 < t.remesh_share() <= 1
+    frame_ms = (t.frame_ms() * t.frames - t.remesh) / t.frames      # without the remeshes
+    gap = sim.next_remesh - sim.frame
+    # the next one waits long enough for this one's cost to be max_share of the frames
+    assert gap >= r.every and gap >= sim.last_remesh_ms * (1 - r.max_share) / (r.max_share * frame_ms)
+    session.advance()
+    rec = sim.info()["remesh"]
+    assert rec["vertices_adaptive"] == sim.vertex_count and rec["remeshes"] == t.remeshes
+    assert abs(rec["mass_change_rel"]) <= 1e-3
+    x = sim.model.positions()
+    assert np.all(np.isfinite(x)) and sim.penetration() <= sc.simulation.collision_margin + 2e-3
+    print(f"\n{t.remeshes} remeshes, {rec['remesh_ms_avg']:.0f} ms each, "
+          f"{100 * rec['share']:.1f} % of the frame time")

@@ -6,7 +6,11 @@ triangle times linear across the two particle layers,
 and on a regular cell of 8 particles the paper's trilinear form
     BP = sum_mnl w_mnl(a, b, g) p[i+m, j+n, k+l].
 Both weight sets sum to one, so a bonding point follows any affine motion
-of its particles exactly.
+of its particles exactly. On an adaptive mesh (knit.adaptive) a point also
+carries an offset o in its face's frame (e1 along corner 0 -> 1, e2 in the
+face normal to it, n the normal; the face taken at the point's thickness g),
+    BP += o_0 e1 + o_1 e2 + o_2 n,
+set at each remesh so that no point moves; zero on the loop lattice.
 """
 import taichi as ti
 
@@ -30,6 +34,18 @@ def layer_direction(x: ti.template(), tri, bary, V):
 
 
 @ti.func
+def face_frame_offset(x: ti.template(), tri, g, V, o):
+    """o (vec3, m) in the frame of the face tri taken at thickness g."""
+    q0 = (1.0 - g) * x[tri[0]] + g * x[V + tri[0]]
+    q1 = (1.0 - g) * x[tri[1]] + g * x[V + tri[1]]
+    q2 = (1.0 - g) * x[tri[2]] + g * x[V + tri[2]]
+    e1 = q1 - q0
+    n = e1.cross(q2 - q0).normalized(1e-20)
+    e1 = e1.normalized(1e-20)
+    return o[0] * e1 + o[1] * n.cross(e1) + o[2] * n
+
+
+@ti.func
 def trilinear_point(p: ti.template(), cell, abg):
     """sum_mnl w_mnl(a,b,g) p[cell[m,n,l]]: cell an 8-vector of particle ids
     ordered m*4 + n*2 + l; abg = (a, b, g)."""
@@ -43,12 +59,18 @@ def trilinear_point(p: ti.template(), cell, abg):
 
 @ti.kernel
 def compute_bonding_points(x: ti.template(), bp_tri: ti.template(), bp_bary: ti.template(),
-                           bp_g: ti.template(), n_bp: ti.i32, n_vertices: ti.i32,
+                           bp_g: ti.template(), bp_off: ti.template(), n_bp: ti.i32,
+                           n_vertices: ti.i32,
                            # outputs
                            bp: ti.template()):
-    """bp[i] for i < n_bp from the particles x (2V,) vec3 m; see the module docstring."""
+    """bp[i] for i < n_bp from the particles x (2V,) vec3 m and the offsets
+    bp_off (vec3 m, face frame); see the module docstring."""
     for i in range(n_bp):
-        bp[i] = barycentric_layer_point(x, bp_tri[i], bp_bary[i], bp_g[i], n_vertices)
+        p = barycentric_layer_point(x, bp_tri[i], bp_bary[i], bp_g[i], n_vertices)
+        o = bp_off[i]
+        if o.norm_sqr() > 0.0:          # the lattice's points have none: its result unchanged
+            p += face_frame_offset(x, bp_tri[i], bp_g[i], n_vertices, o)
+        bp[i] = p
 
 
 @ti.kernel
