@@ -507,9 +507,10 @@ def mesh_report(mesh: AdaptiveMesh) -> list[str]:
 
 def params_from_scene(scene) -> RemeshParams:
     """RemeshParams of a scene's [remesh] section; the finest edge is one loop."""
+    from knit.config import remesh_max_edge
     r, g = scene.remesh, scene.gauge
     return RemeshParams(min_edge=float(np.hypot(g.wale_spacing, g.course_spacing)),
-                        max_edge=r.max_edge, refine_angle=r.refine_angle,
+                        max_edge=remesh_max_edge(scene), refine_angle=r.refine_angle,
                         velocity_weight=r.velocity_weight,
                         layer_scale=(1.0, r.floating_scale, r.loose_scale),
                         max_aspect=r.max_aspect, min_angle_deg=r.min_angle)

@@ -109,13 +109,25 @@ class Layers:
     calibration_frames: int = 0     # full-physics frames gathered; 0 = settle + one clip
 
 
+DEFAULT_MAX_EDGE = 0.03            # m, remesh.max_edge = 0's coarsest edge (if over one loop)
+
+
+def remesh_max_edge(scene) -> float:
+    """m, the coarsest edge remeshing may make: the scene's remesh.max_edge, or
+    (0, the default) DEFAULT_MAX_EDGE but never under one loop (a cell's
+    diagonal): a coarse gauge needs no [remesh] section of its own."""
+    g = scene.gauge
+    return scene.remesh.max_edge or max(DEFAULT_MAX_EDGE, math.hypot(g.wale_spacing, g.course_spacing))
+
+
 @dataclass(kw_only=True)
 class Remesh:
     """Adaptive remeshing (DESIGN.md part 7, paper Fig. 6; knit.adaptive).
     The finest edge is always one loop (a cell's diagonal, from the gauge)."""
     enabled: bool = False           # remesh the simulation mesh (--remesh turns it on)
     every: int = 30                 # frames K between remeshes
-    max_edge: float = 0.03          # m, the coarsest edge (at least one loop)
+    max_edge: float = 0.0           # m, the coarsest edge (at least one loop); 0: automatic,
+                                    # DEFAULT_MAX_EDGE or one loop, whichever is longer
     refine_angle: float = 0.3       # rad, the normal turn one edge may span (curvature)
     velocity_weight: float = 10.0   # s, 1 / the velocity difference per metre one edge may span
     loose_scale: float = 1.5        # tension multiplier on the loose layer (>= 1 refines)
@@ -167,7 +179,7 @@ _MAY_BE_ZERO = {"ease.neck", "ease.bust", "ease.waist", "ease.hip", "ease.upper_
                 "simulation.settle_frames", "render.fov", "layers.weight",
                 "layers.hysteresis", "layers.min_island", "layers.near_rigid_iterations",
                 "layers.self_collision_stiffness", "layers.calibration_frames",
-                "remesh.velocity_weight"}
+                "remesh.velocity_weight", "remesh.max_edge"}
 _VECTORS = {"render.camera_position", "render.camera_lookat", "render.background",
             "render.garment_color", "render.body_color", "layers.ratios"}
 
@@ -276,7 +288,7 @@ def _check_relations(where: str, s: Scene) -> None:
         raise SceneError(f"{where}: layers.hysteresis: must be < 0.5, got {s.layers.hysteresis}")
     r, g = s.remesh, s.gauge
     loop = math.hypot(g.wale_spacing, g.course_spacing)
-    if r.max_edge < loop:
+    if r.max_edge and r.max_edge < loop:
         raise SceneError(f"{where}: remesh.max_edge: must be at least one loop "
                          f"({loop:.4g} m, a cell's diagonal), got {r.max_edge}")
     if r.refine_angle > math.pi / 2:
