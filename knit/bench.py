@@ -44,13 +44,16 @@ def machine() -> dict:
 ROUNDS = 3   # core and peer measured alternately; the ratio is the median of the rounds
 
 
-def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None) -> dict:
+def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
+             remesh: bool = False) -> dict:
     """Our frame's physics and the peer's substep, measured alternately (the
     peer in a fresh process each round, since it re-initialises Taichi), so
-    both see the same machine load; the reported ratio is the median round's."""
+    both see the same machine load; the reported ratio is the median round's.
+    remesh: full physics on the adaptive mesh (knit.adaptive)."""
     from tqdm import tqdm
     from knit.sim import KnitSim
-    sim = KnitSim(scene, clip, substeps=substeps, ratios=(1.0, 0.0, 0.0))   # full physics
+    sim = KnitSim(scene, clip, substeps=substeps, ratios=(1.0, 0.0, 0.0),   # full physics
+                  remesh=remesh)
     settle = scene.simulation.settle_frames
     quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
     for _ in tqdm(range(max(2, frames)), desc="bench core (settle + compile)", unit="frame",
@@ -72,6 +75,8 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None)
             "springs_per_particle": 2.0 * sim.spring_count / n_p,
             "penetration_mm": sim.penetration() * 1e3, "settle_frames": settle,
             "frames_simulated": frames_done}
+    if sim.mesh is not None:
+        core["remesh"] = sim.remesh_record()
     yarn = run_yarn(sim, scene)
     return {"machine": machine(), "arch": arch, "core": core, "yarn": yarn, "peer": peer,
             "ratio_core_over_peer": ratio,
@@ -80,17 +85,20 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None)
                        for r, t, p in rounds]}
 
 
-def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None) -> dict:
+def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
+               remesh: bool = False) -> dict:
     """The hybrid frame against full physics on the same mesh and clip (issue 4's
     speed target): two simulations, settled, then stepped alternately frame by
     frame so both see the same machine load; the ratio is the median of the
-    per-frame ratios."""
+    per-frame ratios. remesh: the hybrid on the adaptive mesh, remeshed on its
+    schedule, against full physics on the loop lattice (issue 5's speed
+    figure; the hybrid's frame times include its remeshes)."""
     from tqdm import tqdm
     from knit.sim import KnitSim, StageTimes
     quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
     ratios = tuple(scene.layers.ratios)
     full = KnitSim(scene, clip, substeps=substeps, ratios=(1.0, 0.0, 0.0))
-    hyb = KnitSim(scene, clip, substeps=substeps, ratios=ratios)
+    hyb = KnitSim(scene, clip, substeps=substeps, ratios=ratios, remesh=remesh)
     settle = max(2, scene.simulation.settle_frames)
     for _ in tqdm(range(settle), desc="bench layers (settle + compile)", unit="frame",
                   disable=quiet):
@@ -108,7 +116,8 @@ def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=Non
     record = lambda sim, t: {"ms_per_frame": float(np.median(t) * 1e3),
                              "stages_ms": sim.times.per_frame(), "substeps": sim.substeps,
                              "layers": sim.layers.counts(), "particles": sim.particle_count}
-    return {"machine": machine(), "arch": arch, "ratios": list(ratios),
+    extra = {"remesh": hyb.remesh_record()} if hyb.mesh is not None else {}
+    return {"machine": machine(), "arch": arch, "ratios": list(ratios), **extra,
             "vertices": full.vertex_count, "loops": full.garment.loop_count,
             "frames": int(max(1, frames)), "full": record(full, t_full),
             "hybrid": dict(record(hyb, t_hyb), physical_particles=int(hyb.layers.n_phys),
@@ -137,6 +146,8 @@ def run_yarn(sim, scene) -> dict:
     from knit.yarn import YarnGeometry, time_update
     yg = YarnGeometry(sim.garment, pattern_chart(scene.pattern), scene.gauge,
                       budget_triangles=DEFAULT_YARN_BUDGET, base_color=scene.render.garment_color)
+    if sim.mesh is not None:           # on the adaptive mesh: embedded from the lattice at rest
+        yg.remesh(sim.remesher, sim.mesh, sim.rest_x, sim.lattice_rest_x)
     out = time_update(yg, sim.model.x, camera_pos=tuple(scene.render.camera_position))
     out["pattern"] = scene.pattern
     return out

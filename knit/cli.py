@@ -134,11 +134,19 @@ def make_parser() -> argparse.ArgumentParser:
                                           "(default: the scene's)")
 
     def look(sp):
-        sp.add_argument("--view", default="both", choices=["yarn", "surface", "both", "layers"],
-                        help="draw the yarn tubes, the garment surface, both (default), or "
-                             "the surface coloured by layer (tight blue, floating amber, loose red)")
+        sp.add_argument("--view", default="both",
+                        choices=["yarn", "surface", "both", "layers", "mesh"],
+                        help="draw the yarn tubes, the garment surface, both (default), "
+                             "the surface coloured by layer (tight blue, floating amber, loose "
+                             "red), or the simulation mesh's edges (the adaptive one with --remesh)")
         sp.add_argument("--yarn-budget", type=_positive_int, default=600_000,
                         help="triangles of yarn tube per frame (level of detail)")
+
+    def remeshed(sp):
+        sp.add_argument("--remesh", action="store_true",
+                        help="simulate on the adaptive mesh (knit/adaptive.py), remeshed after "
+                             "the calibration pass and every [remesh] every frames (the same "
+                             "as the scene's [remesh] enabled = true)")
 
     def budgeted(sp):
         sp.add_argument("--budget-ms", type=_budget_ms, metavar="B",
@@ -163,6 +171,7 @@ def make_parser() -> argparse.ArgumentParser:
     look(d)
     video(d, "out/demo.mp4")
     budgeted(d)
+    remeshed(d)
     d.add_argument("--max-frames", dest="frames", type=_positive_int,
                    help="window: quit after N frames (the same as --frames)")
     d.add_argument("--headless", action="store_true", help="export a video even with a display")
@@ -176,6 +185,7 @@ def make_parser() -> argparse.ArgumentParser:
     look(e)
     video(e, "out/export.mp4")
     budgeted(e)
+    remeshed(e)
     m = sub.add_parser("mesh", help="export the yarn, garment surface or body mesh of a frame")
     common(m)
     layered(m)
@@ -196,7 +206,7 @@ def make_parser() -> argparse.ArgumentParser:
     layered(i)
     i.add_argument("--json", action="store_true", help="print JSON")
     i.add_argument("--remesh", action="store_true",
-                   help="also remesh the garment adaptively after the calibration pass and "
+                   help="remesh the garment adaptively after the calibration pass and "
                         "report it (vertices, largest F, smallest angle, mass change, ms)")
     b = sub.add_parser("bench", help="measure speed")
     common(b)
@@ -209,6 +219,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="accuracy: the preview garment and a short clip (under 90 s)")
     b.add_argument("--out", default="out/bench", help="folder for bench.json")
     b.add_argument("--frames", type=_positive_int, default=30, help="frames to time")
+    b.add_argument("--remesh", action="store_true",
+                   help="core: full physics on the adaptive mesh; layers: the hybrid on the "
+                        "adaptive mesh against full physics on the loop lattice")
     from knit import stability
     stability.add_parser(sub)
     from knit import illustrate
@@ -255,6 +268,8 @@ def _load(args):
         raise UsageError("--budget-ms: it chooses the layer proportions; leave out --ratios")
     if getattr(args, "ratios", None):
         scene.layers.ratios = list(args.ratios)
+    if getattr(args, "remesh", False):          # --remesh: as the scene's [remesh] enabled
+        scene.remesh.enabled = True
     if hasattr(args, "pattern"):
         from knit.chart import pattern_chart
         args.chart = pattern_chart(scene.pattern)
@@ -269,11 +284,9 @@ def cmd_info(args) -> int:
     scene, clip = _load(args)
     init_taichi(args.arch)
     from knit.sim import KnitSim
-    sim = KnitSim(scene, clip, substeps=args.substeps)
+    # --remesh: the sim remeshes itself after the calibration pass; info says how
+    sim = KnitSim(scene, clip, substeps=args.substeps, remesh=scene.remesh.enabled)
     info = sim.info()
-    if args.remesh or scene.remesh.enabled:      # after the calibration pass (sim at rest)
-        from knit.adaptive import remesh_summary
-        info["remesh"] = remesh_summary(sim)[0]
     if args.json:
         print(json.dumps(info))
     else:
@@ -298,7 +311,8 @@ def cmd_export(args, default_out: str) -> int:
     from knit.session import Session
     front = _budget_front(args, front, scene, arch.name)
     session = Session(scene, clip, size=size, show_window=False, substeps=args.substeps,
-                      view=args.view, chart=args.chart, yarn_budget=args.yarn_budget)
+                      view=args.view, chart=args.chart, yarn_budget=args.yarn_budget,
+                      remesh=scene.remesh.enabled)
     if front is not None:
         session.start_budget(front, args.budget_ms, log=tqdm.write)
     t0 = time.perf_counter()
@@ -318,6 +332,11 @@ def cmd_export(args, default_out: str) -> int:
           f"{writer.count / wall:.1f} frames/s overall")
     if session.budget is not None:
         print(session.budget.summary())
+    if session.sim.mesh is not None:
+        r = session.sim.remesh_record()
+        print(f"remesh: {r['vertices_uniform']} -> {r['vertices_adaptive']} vertices "
+              f"({r['substeps']} substeps); {r['remeshes']} remeshes between frames, "
+              f"{r['remesh_ms_avg']:.0f} ms each, {100 * r['share']:.1f} % of the frame time")
     return 0
 
 
@@ -371,7 +390,8 @@ def cmd_demo(args) -> int:
     from knit.session import Session
     front = _budget_front(args, front, scene, arch.name)
     session = Session(scene, clip, size=size, show_window=True, substeps=args.substeps,
-                      view=args.view, chart=args.chart, yarn_budget=args.yarn_budget)
+                      view=args.view, chart=args.chart, yarn_budget=args.yarn_budget,
+                      remesh=scene.remesh.enabled)
     if front is not None:
         session.start_budget(front, args.budget_ms)
     try:
@@ -392,15 +412,18 @@ def _frame_state(args, scene, clip, tubes: bool):
     from knit.sim import KnitSim
     from knit.yarn import YarnGeometry
     from tqdm import tqdm
-    sim = KnitSim(scene, clip, substeps=args.substeps)
-    for _ in tqdm(range(args.frame), desc="knitsim simulate", unit="frame",
-                  disable=os.environ.get("KNITSIM_PROGRESS") == "0" or args.frame == 0):
-        sim.step()
+    sim = KnitSim(scene, clip, substeps=args.substeps, remesh=scene.remesh.enabled)
     # every loop tessellated (160 triangles a loop: the coarsest level and
     # upgrades), with no camera to cull by: an export is not a frame budget
     budget = 160 * sim.garment.loop_count if tubes else 1
     yg = YarnGeometry(sim.garment, args.chart, scene.gauge, budget_triangles=budget,
                       base_color=scene.render.garment_color)
+    if sim.mesh is not None:           # on the adaptive mesh: embedded at rest, re-embedded at remeshes
+        yg.remesh(sim.remesher, sim.mesh, sim.rest_x, sim.lattice_rest_x)
+        sim.remesh_hooks.append(lambda s, x_old: yg.remesh(s.remesher, s.mesh, s.model.positions(), x_old))
+    for _ in tqdm(range(args.frame), desc="knitsim simulate", unit="frame",
+                  disable=os.environ.get("KNITSIM_PROGRESS") == "0" or args.frame == 0):
+        sim.step()
     yg.update(sim.model.x)
     return sim, yg
 
@@ -464,7 +487,8 @@ def cmd_bench(args) -> int:
     if args.suite == "accuracy":
         return _bench_accuracy(args, scene, clip, out, actual.name)
     from knit.bench import run_core
-    result = run_core(scene, clip, frames=args.frames, arch=actual.name, substeps=args.substeps)
+    result = run_core(scene, clip, frames=args.frames, arch=actual.name, substeps=args.substeps,
+                      remesh=scene.remesh.enabled)
     from knit.export import atomic_write
     atomic_write(out / "bench.json", lambda p: p.write_text(json.dumps(result, indent=2)))
     c, p = result["core"], result["peer"]
@@ -502,7 +526,8 @@ def _bench_accuracy(args, scene, clip, out: Path, arch: str) -> int:
 def _bench_layers(args, scene, clip, out: Path, arch: str) -> int:
     from knit.bench import run_layers
     from knit.export import atomic_write
-    r = run_layers(scene, clip, frames=args.frames, arch=arch, substeps=args.substeps)
+    r = run_layers(scene, clip, frames=args.frames, arch=arch, substeps=args.substeps,
+                   remesh=scene.remesh.enabled)
     atomic_write(out / "bench_layers.json", lambda p: p.write_text(json.dumps(r, indent=2)))
     f, h = r["full"], r["hybrid"]
     st = h["stages_ms"]
@@ -514,6 +539,11 @@ def _bench_layers(args, scene, clip, out: Path, arch: str) -> int:
           f"particles, {h['substeps']} substeps): {h['ms_per_frame']:.1f} ms/frame = physics "
           f"{st['physics']:.1f} + near-rigid {st['near_rigid']:.1f} + layers {st['layers']:.1f} "
           f"+ pose {st['pose']:.1f}")
+    if "remesh" in r:
+        m = r["remesh"]
+        print(f"hybrid on the adaptive mesh: {m['vertices_adaptive']} of {m['vertices_uniform']} "
+              f"vertices; {m['remeshes']} remeshes between frames, {m['remesh_ms_avg']:.0f} ms "
+              f"each, {100 * m['share']:.1f} % of its frame time")
     print(f"ratio hybrid/full: {r['ratio_hybrid_over_full']:.2f}  -> {out / 'bench_layers.json'}")
     return 0
 

@@ -157,3 +157,40 @@ def test_remesh_schedule_keeps_its_share(session):
     assert np.all(np.isfinite(x)) and sim.penetration() <= sc.simulation.collision_margin + 2e-3
     print(f"\n{t.remeshes} remeshes, {rec['remesh_ms_avg']:.0f} ms each, "
           f"{100 * rec['share']:.1f} % of the frame time")
+
+
+# ---------------------------------------------------------------- the command line (issue 5, part 7)
+
+def _run(*args):
+    import os
+    import subprocess
+    import sys
+    root = Path(PREVIEW).parent.parent.parent
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", KNITSIM_PROGRESS="0")
+    env.pop("DISPLAY", None)
+    return subprocess.run([sys.executable, str(root / "main.py"), *args], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_scene_key_turns_remeshing_on_and_info_reports_the_sims_mesh(tmp_path):
+    import json
+    scene = tmp_path / "remeshed.toml"
+    scene.write_text(Path(PREVIEW).read_text() + "\n[remesh]\nenabled = true\n")
+    r = _run("info", "--json", "--scene", str(scene))
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    rec = info["remesh"]
+    assert set(rec) >= {"vertices_uniform", "vertices_adaptive", "max_F", "min_angle_deg",
+                        "mass_change_rel", "ms"}
+    assert info["vertices"] == rec["vertices_adaptive"] and info["particles"] == 2 * info["vertices"]
+    assert rec["max_F"] <= 1.0 + 1e-9 and rec["min_angle_deg"] >= 10.0
+    assert abs(rec["mass_change_rel"]) <= 1e-3
+
+
+def test_export_remesh_view_mesh_writes_frames(tmp_path):
+    out = tmp_path / "frames"
+    r = _run("export", "--scene", PREVIEW, "--remesh", "--view", "mesh", "--frames", "2",
+             "--size", "160x120", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert len(list(out.glob("*.png"))) == 2
+    assert "remesh: 3283 -> " in r.stdout
