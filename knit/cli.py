@@ -444,7 +444,7 @@ def cmd_mesh(args) -> int:
                                process=False)
     elif args.what == "surface":
         x = sim.model.positions()
-        mesh = trimesh.Trimesh(x[sim.vertex_count:], sim.garment.faces, process=False)
+        mesh = trimesh.Trimesh(x[sim.vertex_count:], sim.faces, process=False)   # the current mesh
     else:
         mesh = trimesh.Trimesh(sim.body_vertices(), sim.avatar.rest_mesh()[1], process=False)
     atomic_write(out, lambda p: mesh.export(str(p), file_type=out.suffix.lower()[1:]))
