@@ -12,15 +12,14 @@ from knit.sim import KnitSim
 
 def garment_colors(sim: KnitSim, base) -> np.ndarray:
     """Per-vertex garment colour: the yarn colour, every other course a shade
-    darker so the knitted courses read at a distance. (V,3) float32 (on an
-    adaptive mesh each vertex takes the course of the nearest lattice vertex
-    at rest)."""
+    darker so the knitted courses read at a distance. (V,3) float32. An
+    adaptive mesh is coarser than a course where the knit is smooth: its
+    vertices sampling the stripes would mottle the surface, so it takes the
+    stripes' mean shade."""
     base = np.asarray(base, np.float32)
-    course = sim.garment.course
     if sim.mesh is not None:
-        from scipy.spatial import cKDTree
-        course = course[cKDTree(sim.garment.vertices).query(sim.mesh.X)[1]]
-    shade = np.where(course % 2 == 0, 1.0, 0.86).astype(np.float32)
+        return np.tile(base * np.float32(0.93), (sim.vertex_count, 1))
+    shade = np.where(sim.garment.course % 2 == 0, 1.0, 0.86).astype(np.float32)
     return base[None, :] * shade[:, None]
 
 
