@@ -3,7 +3,11 @@
     reference  full physics (ratios 1,0,0) on the uniform loop lattice at
                REF_STEP_FACTOR times the automatic substeps, on the same clip
     variants   the paper's stratification ratios and full physics at the
-               automatic step, all on the reference's mesh (vertex to vertex)
+               automatic step, each on the reference's mesh (vertex to vertex)
+               and on the adaptive mesh (`remesh: true`: knit.adaptive,
+               remeshed after the calibration and on the scene's schedule;
+               compared at the lattice's vertices, each located in the
+               current adaptive mesh by its material coordinates)
 
 All simulations are built first, then stepped in lockstep, frame by frame
 (reference, then each variant, in turn), so every one of them sees the same
@@ -21,8 +25,11 @@ Accuracy, every frame, against the reference's frame:
                (knit.layers.detail_complexity: the normal part of the
                umbrella Laplacian, ~|H| h^2) with the reference's, mean over frames
 
-Remeshing (knit.remesh) is not wired into the simulation yet: every run is
-"remesh": false and the remesh stage is absent.
+A remeshed run's stage_ms["remesh"] is the MEAN over the timed frames of
+the remeshes between frames (a median would be zero: one frame in K
+remeshes), and its ms_per_frame the median of its frames without their
+remesh plus that mean (on the lattice, the plain median); the remeshes'
+share of the frame time is remesh_share (knit.sim.StageTimes).
 
 Scaling: the gauge (wale and course spacing, scaled together) varied so the
 loop count spans a range; full physics and the default hybrid, ms per frame
@@ -42,7 +49,7 @@ import numpy as np
 
 REF_STEP_FACTOR = 2             # the reference's substeps over the automatic ones
 INSIDE_MM = 1.0                 # a vertex deeper than this inside the body counts as penetrating
-STAGES = ("physics", "near_rigid", "layers", "guard", "pose")
+STAGES = ("physics", "near_rigid", "layers", "guard", "pose", "remesh")
 VARIANTS = (                    # (name, ratios tight/floating/loose)
     ("hybrid 0.35/0.30/0.35", (0.35, 0.30, 0.35)),
     ("hybrid 0.2/0.6/0.2", (0.2, 0.6, 0.2)),
@@ -52,6 +59,7 @@ VARIANTS = (                    # (name, ratios tight/floating/loose)
     ("full, automatic step", (1.0, 0.0, 0.0)),
 )
 REFERENCE = "reference"
+REMESHED = ", remeshed"          # the name suffix of a variant's run on the adaptive mesh
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -136,13 +144,33 @@ class Accuracy:
                 "wrinkle_corr": float(np.mean(self.wrinkle)) if self.wrinkle else float("nan")}
 
 
-def frame_state(sim, offset, nbr) -> dict:
-    """Material points (inner particles, (V,3) m), detail complexity (V,) m and
-    the share of vertices more than INSIDE_MM inside the body, of this frame."""
-    from knit.layers import detail_complexity
-    V = sim.vertex_count
+def lattice_points(sim) -> tuple[np.ndarray, np.ndarray]:
+    """(inner, outer) (V,3) m at the loop lattice's vertices: the particles
+    themselves, or on an adaptive mesh each lattice vertex located in its
+    current mesh by its material coordinates (barycentric in its face; the
+    located faces are kept until the next remesh)."""
     x = sim.model.positions().astype(np.float64)
-    inner, outer = x[:V], x[V:2 * V]
+    V = sim.vertex_count
+    if sim.mesh is None:
+        return x[:V], x[V:2 * V]
+    from knit.adaptive import embed, embedded_positions
+    cache = getattr(sim, "_bench_lattice_embedding", None)
+    if cache is None or cache[0] is not sim.mesh:
+        Vl = sim.garment.vertex_count
+        chart, u = np.zeros(Vl, np.int64), np.zeros((Vl, 2))
+        for ci, c in reversed(list(enumerate(sim.remesher.uniform.charts))):
+            chart[c.vertex], u[c.vertex] = ci, c.u        # a seam vertex: any of its copies
+        cache = sim._bench_lattice_embedding = (sim.mesh, embed(sim.mesh, x[:V], chart, u))
+    emb = cache[1]
+    return embedded_positions(sim.mesh, x[:V], emb), embedded_positions(sim.mesh, x[V:2 * V], emb)
+
+
+def frame_state(sim, offset, nbr) -> dict:
+    """Material points (inner particles, (V,3) m, V the lattice's), detail
+    complexity (V,) m and the share of vertices more than INSIDE_MM inside
+    the body, of this frame."""
+    from knit.layers import detail_complexity
+    inner, outer = lattice_points(sim)
     d, _ = sim.avatar.sdf(inner, sim.pose, sim.root)
     return {"x": inner, "detail": detail_complexity(inner, outer - inner, offset, nbr),
             "inside": float(np.mean(d < -INSIDE_MM * 1e-3))}
@@ -187,12 +215,17 @@ def _quiet() -> bool:
 
 def _record(name, sim, ratios, times_s, stage_ms, acc: Accuracy, substeps) -> dict:
     physical = int(sim.layers.n_phys) if sim.layers.active else int(sim.particle_count)
-    return {"name": name, "ratios": [float(r) for r in ratios], "remesh": False,
+    t = sim.times
+    remesh = {"remeshes": int(t.remeshes), "remesh_ms_per_frame": t.remesh / max(t.frames, 1),
+              "remesh_share": float(t.remesh_share()),
+              "startup_remesh_ms": float(sim.remesh_ms)} if sim.mesh is not None else {}
+    return {"name": name, "ratios": [float(r) for r in ratios], "remesh": sim.mesh is not None,
+            "vertices": int(sim.vertex_count), **remesh,
             "loops": int(sim.garment.loop_count), "particles": physical,
             "particles_total": int(sim.particle_count), "substeps": int(substeps),
             "layers": sim.layers.counts(),
-            "ms_per_frame": float(np.median(times_s) * 1e3),
-            "ms_per_frame_mean": float(np.mean(times_s) * 1e3),
+            "ms_per_frame": float(np.median(times_s) * 1e3) + stage_ms["remesh"],
+            "ms_per_frame_mean": float(np.mean(times_s) * 1e3) + stage_ms["remesh"],
             "stage_ms": stage_ms, **acc.result()}
 
 
@@ -206,12 +239,17 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     from knit.yarn import time_update
     builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
                   unit="sim", disable=_quiet())
+    builds.total += len(VARIANTS)
     sims = []
     with shared_build():
         for name, ratios in VARIANTS:
             sims.append((name, ratios, KnitSim(scene, clip, ratios=ratios)))
             builds.update()
         full_auto = sims[-1][2]
+        for name, ratios in VARIANTS:                     # the same on the adaptive mesh
+            sims.append((name + REMESHED, ratios,
+                         KnitSim(scene, clip, ratios=ratios, remesh=True)))
+            builds.update()
         ref = KnitSim(scene, clip, substeps=REF_STEP_FACTOR * full_auto.substeps,
                       ratios=(1.0, 0.0, 0.0))
         builds.update()
@@ -251,22 +289,31 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
                 if frame > settle:
                     acc_clip[name].add(states[REFERENCE], state)
     yg = yarn_geometry(ref, scene)                 # one for all: the same lattice
+    yg_adaptive = None                             # one for the remeshed runs, embedded in each
     yarn = {}
     records = []
     for name, ratios, sim in sims:
         rows = np.array(stage_rows[name]).reshape(-1, len(STAGES))
         stage = {k: float(np.median(rows[:, i])) for i, k in enumerate(STAGES)}
+        if sim.mesh is not None and len(rows):     # the remeshes' mean, not their median (zero)
+            stage["remesh"] = float(np.mean(rows[:, STAGES.index("remesh")]))
         if name in failed:
-            rec = {"name": name, "ratios": list(ratios), "remesh": False, "error": failed[name]}
+            rec = {"name": name, "ratios": list(ratios), "remesh": sim.mesh is not None,
+                   "error": failed[name]}
             records.append(rec)
             continue
-        y = time_update(yg, sim.model.x, camera_pos=tuple(scene.render.camera_position),
+        y_geom = yg
+        if sim.mesh is not None:
+            yg_adaptive = yg_adaptive or yarn_geometry(ref, scene)
+            yg_adaptive.embed_at_rest(sim)
+            y_geom = yg_adaptive
+        y = time_update(y_geom, sim.model.x, camera_pos=tuple(scene.render.camera_position),
                         repeats=plan.yarn_repeats)       # yarn geometry on the final state
         yarn = y if name == REFERENCE else yarn
         stage["yarn"] = float(y["ms_per_frame"])
         stage["render"] = None                 # rasterising excluded
-        stage["remesh"] = None                 # not wired into the simulation
-        records.append(_record(name, sim, ratios, times[name], stage, acc[name], sim.substeps))
+        t_frames = np.asarray(times[name]) - rows[:, STAGES.index("remesh")] * 1e-3   # s, without remeshes
+        records.append(_record(name, sim, ratios, t_frames, stage, acc[name], sim.substeps))
         records[-1]["after_settle"] = acc_clip[name].result()   # the clip frames alone
         records[-1]["stage_ms_mean"] = {k: float(np.mean(rows[:, i])) for i, k in enumerate(STAGES)}
         records[-1]["guard_recoveries"] = int(sim.guard.recoveries)
@@ -398,6 +445,9 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
     if quick and not scene.layers.calibration_frames:       # settle + 10 frames, not a whole clip
         scene = dataclasses.replace(scene, layers=dataclasses.replace(
             scene.layers, calibration_frames=scene.simulation.settle_frames + 10))
+    if quick:                           # a remesh within the few timed frames
+        scene = dataclasses.replace(scene, remesh=dataclasses.replace(
+            scene.remesh, every=min(scene.remesh.every, max(plan.clip_frames // 3, 1))))
     t_start = time.perf_counter()
     reference, runs, live = run_variants(scene, clip, plan)
     ok = [r for r in runs if "ms_per_frame" in r]
@@ -407,6 +457,8 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
     default = tuple(float(x) for x in scene.layers.ratios)
     base = []
     for r in ok:
+        if r["remesh"]:
+            continue                               # scaling: on the loop lattice
         if r["name"] == "full, automatic step":
             base.append({"model": "full", "ratios": r["ratios"], "loops": r["loops"],
                          "particles": r["particles"], "substeps": r["substeps"],
@@ -430,8 +482,10 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
                        "frames (stage_ms_mean: means); "
                        "speedup = reference ms_per_frame / run ms_per_frame, this run; "
                        "errors over every frame (settle included), vertex to vertex on the "
-                       "same lattice; remeshing is not wired into the simulation yet, so every "
-                       "run is remesh: false"),
+                       "same lattice (a remeshed run's at the lattice's vertices located in "
+                       "its adaptive mesh); remesh: true runs simulate on the adaptive mesh, "
+                       "remeshed after the calibration and every [remesh] every frames, their "
+                       "stage_ms remesh the mean over the timed frames"),
             "reference": reference, "runs": runs, "pareto": [ok[i]["name"] for i in front],
             "scaling": scaling, "scaling_fit": scaling_fits(scaling),
             "peers": peers, "core": core, "wall_s": time.perf_counter() - t_start}
@@ -454,22 +508,28 @@ def table1(result: dict) -> str:
     lines = [f"# Table 1, redone ({result['scene']}, clip {result['clip']}, "
              f"{ref['loops']} loops, {ref['timed_frames']} timed frames)", "",
              f"Reference: full physics at {ref['substeps']} substeps ({ref['step_factor']}x the "
-             f"automatic {ref['automatic_substeps']}). No run remeshes (not wired yet). "
+             f"automatic {ref['automatic_substeps']}). Each ratio on the loop lattice and "
+             "remeshed (the adaptive mesh, remeshed every [remesh] every frames: its remesh "
+             "column the mean ms a frame, left out of the median ms/frame). "
              "Rasterising excluded; yarn geometry in its own column.", "",
-             "| ratios tight/floating/loose | physical particles | substeps | ms/frame | "
-             "physics | near-rigid | yarn | speedup vs reference | speedup vs full (auto step) "
-             "| RMS error mm | RMS after settle mm | max error mm | penetration % | wrinkle corr |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| ratios tight/floating/loose | mesh | vertices | physical particles | substeps | "
+             "ms/frame | physics | near-rigid | remesh | yarn | speedup vs reference | "
+             "speedup vs full (auto step) | RMS error mm | RMS after settle mm | max error mm | "
+             "penetration % | wrinkle corr |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in result["runs"]:
         if "ms_per_frame" not in r:
-            lines.append(f"| {'/'.join(f'{x:g}' for x in r['ratios'])} | failed: {r['error']} |"
-                         + " |" * 12)
+            lines.append(f"| {'/'.join(f'{x:g}' for x in r['ratios'])} | "
+                         f"{'adaptive' if r['remesh'] else 'lattice'} | failed: {r['error']} |"
+                         + " |" * 14)
             continue
         s = r["stage_ms"]
         vs_full = full["ms_per_frame"] / r["ms_per_frame"] if full else float("nan")
         label = "/".join(f"{x:g}" for x in r["ratios"]) + (" (reference)" if r["name"] == REFERENCE else "")
-        lines.append(f"| {label} | {r['particles']} | {r['substeps']} | {r['ms_per_frame']:.1f} | "
-                     f"{s['physics']:.1f} | {s['near_rigid']:.1f} | {s['yarn']:.1f} | "
+        mesh = "adaptive" if r["remesh"] else "lattice"
+        lines.append(f"| {label} | {mesh} | {r['vertices']} | {r['particles']} | {r['substeps']} | "
+                     f"{r['ms_per_frame']:.1f} | {s['physics']:.1f} | {s['near_rigid']:.1f} | "
+                     f"{s['remesh']:.1f} | {s['yarn']:.1f} | "
                      f"{r['speedup']:.2f}x | {vs_full:.2f}x | {r['rms_error_mm']:.2f} | "
                      f"{r['after_settle']['rms_error_mm']:.2f} | "
                      f"{r['max_error_mm']:.1f} | {r['penetration_pct']:.2f} | "
@@ -504,7 +564,8 @@ def plot_speed_accuracy(result: dict, path: Path) -> None:
     for r in ok:
         on = r.get("pareto")
         ax.scatter(r["rms_error_mm"], r["ms_per_frame"], s=55 if on else 35,
-                   c="tab:red" if on else "tab:gray", zorder=3, edgecolors="k", linewidths=0.5)
+                   c="tab:red" if on else "tab:gray", zorder=3, edgecolors="k", linewidths=0.5,
+                   marker="^" if r.get("remesh") else "o")
         ax.annotate(r["name"], (r["rms_error_mm"], r["ms_per_frame"]), textcoords="offset points",
                     xytext=(6, 4), fontsize=8)
     front = sorted((r for r in ok if r.get("pareto")), key=lambda r: r["rms_error_mm"])
@@ -518,7 +579,7 @@ def plot_speed_accuracy(result: dict, path: Path) -> None:
     ax.set_ylabel("ms per frame (simulation, median)")
     ref = result["reference"]
     ax.set_title(f"Speed against accuracy: {result['scene']}, {ref['loops']} loops "
-                 f"(remeshing not wired: all runs remesh off)", fontsize=9)
+                 f"(circles: the loop lattice; triangles: remeshed, the adaptive mesh)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
@@ -573,17 +634,19 @@ def summary(result: dict) -> list:
     """Lines for stdout."""
     ref = result["reference"]
     out = [f"reference: full physics, {ref['substeps']} substeps ({ref['step_factor']}x auto), "
-           f"{ref['loops']} loops, {ref['ms_per_frame']:.1f} ms/frame; remeshing not wired "
-           f"(all runs remesh: false)"]
+           f"{ref['loops']} loops, {ref['ms_per_frame']:.1f} ms/frame; each ratio on the lattice "
+           f"and remeshed (the adaptive mesh)"]
     for r in result["runs"]:
         if "ms_per_frame" not in r:
             out.append(f"  {r['name']:<24} failed: {r['error']}")
             continue
-        out.append(f"  {r['name']:<24} {r['ms_per_frame']:8.1f} ms/frame  x{r['speedup']:5.2f}  "
+        rem = (f"  [{r['vertices']} vertices, remesh {r['remesh_ms_per_frame']:.1f} ms/frame, "
+               f"{100 * r['remesh_share']:.1f} %]" if r["remesh"] else "")
+        out.append(f"  {r['name']:<34} {r['ms_per_frame']:8.1f} ms/frame  x{r['speedup']:5.2f}  "
                    f"RMS {r['rms_error_mm']:6.2f} mm  max {r['max_error_mm']:6.1f} mm  "
                    f"pen {r['penetration_pct']:5.2f} %  wrinkle r {r['wrinkle_corr']:.3f}  "
                    f"(clip frames RMS {r['after_settle']['rms_error_mm']:.2f} mm)"
-                   f"{'  (front)' if r.get('pareto') else ''}")
+                   f"{'  (front)' if r.get('pareto') else ''}{rem}")
     fits = result["scaling_fit"]
     out.append("scaling slope (ms/frame vs loops): " + ", ".join(
         f"{k} {v['slope']:.2f} ({v['slope_per_substep']:.2f} per substep)" for k, v in fits.items()))

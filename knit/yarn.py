@@ -235,6 +235,19 @@ class YarnGeometry:
         compute_bonding_points(x_field, self.bp_tri, self.bp_bary, self.bp_g, self.bp_off,
                                self.n_bp, self.n_vertices, self.bp)
 
+    def embed_at_rest(self, sim):
+        """Embed the yarn in a simulation's current mesh as the lattice put it
+        at rest (offsets relative to the rest shapes); on the lattice itself,
+        the placement's own weights. For one geometry timed on several sims."""
+        pl = self.placement
+        self._embedding, self.n_vertices = None, pl.n_vertices
+        self.bp_tri.from_numpy(pl.bp_tri[self._src].astype(np.int32))
+        self.bp_bary.from_numpy(pl.bp_bary[self._src].astype(np.float32))
+        self.bp_off.fill(0.0)
+        self._levels_set = False
+        if sim.mesh is not None:
+            self.remesh(sim.remesher, sim.mesh, sim.rest_x, sim.lattice_rest_x)
+
     def remesh(self, remesher, mesh, x_new: np.ndarray, x_old: np.ndarray):
         """Re-embed every bonding point in a new adaptive mesh (issue 5, part 4):
         its material coordinates (from the loop lattice, once) located in the
@@ -245,9 +258,10 @@ class YarnGeometry:
         from knit.adaptive import embed_layer_points, lattice_material_points, layer_points
         pl = self.placement
         g = pl.bp_g.astype(np.float64)
+        tri0, bary0 = pl.bp_tri.astype(np.int64), pl.bp_bary.astype(np.float64)
         if self._material is None:
-            tri0, bary0 = pl.bp_tri.astype(np.int64), pl.bp_bary.astype(np.float64)
             self._material = lattice_material_points(remesher, tri0, bary0)
+        if self._embedding is None:                 # on the lattice still
             self._embedding = (tri0, bary0, np.zeros((pl.bp_count, 3)))
         points = layer_points(x_old, self.n_vertices, *self._embedding[:2], g, self._embedding[2])
         self._embedding = embed_layer_points(mesh, x_new, *self._material, g, points)

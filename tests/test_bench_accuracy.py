@@ -43,13 +43,20 @@ def test_schema(quick):
     assert {"ms_per_frame", "substeps", "automatic_substeps"} <= set(d["reference"])
     for r in d["runs"]:
         assert RUN_KEYS <= set(r), RUN_KEYS - set(r)
-        assert r["remesh"] is False                    # remeshing is not wired yet
+        assert isinstance(r["remesh"], bool)
         assert len(r["ratios"]) == 3 and abs(sum(r["ratios"]) - 1) < 1e-6
         assert {"physics", "near_rigid", "layers", "guard", "pose", "yarn"} <= set(r["stage_ms"])
-    ratios = {tuple(r["ratios"]) for r in d["runs"]}
+    ratios = {(tuple(r["ratios"]), r["remesh"]) for r in d["runs"]}
     for want in ((0.35, 0.30, 0.35), (0.2, 0.6, 0.2), (0.1, 0.8, 0.1), (0.5, 0.0, 0.5),
                  (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):
-        assert want in ratios
+        assert (want, False) in ratios and (want, True) in ratios     # lattice and remeshed
+    lattice = d["reference"]["vertices"]
+    for r in d["runs"]:
+        if r["remesh"] and "ms_per_frame" in r:     # on the adaptive mesh, remeshed in the window
+            assert r["vertices"] != lattice and r["remeshes"] >= 1
+            assert r["stage_ms"]["remesh"] > 0 and 0 < r["remesh_share"] < 1
+        elif "ms_per_frame" in r:
+            assert r["vertices"] == lattice and r["stage_ms"]["remesh"] == 0
     assert d["peers"][0]["particles"] > 0 and d["core"]["ns_per_particle_substep"] > 0
 
 
