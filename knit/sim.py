@@ -38,6 +38,7 @@ UNROLL = 4   # substeps per kernel launch
 # lattice's particles, springs and faces: the finest edge is one loop, but a
 # refined fold or a split seam can ask for a little more than the lattice.
 REMESH_HEADROOM = 1.3
+RECENT_FRAMES = 15       # frames whose median ms sets the remesh interval
 
 
 def smoothstep(x: float) -> float:
@@ -126,6 +127,7 @@ class KnitSim:
         self.remesher = None
         self.remesh_hooks = []    # f(sim, x_old (2V_old,3)) after each remesh (yarn, renderer)
         self.next_remesh = None   # frame of the next scheduled remesh; None: no schedule
+        self._recent_ms = []      # ms of the last RECENT_FRAMES frames, remeshes left out
         self.avatar = Avatar(scene.mannequin)
         self.clip = clip if isinstance(clip, Clip) else load_clip(clip or scene.motion)
         self.garment: Garment = build_garment(scene, self.avatar)
@@ -262,15 +264,21 @@ class KnitSim:
         self.last_remesh_ms = ms
         return res
 
-    def _schedule_remesh(self):
-        """Every [remesh] every frames, the interval stretched so that the
-        remeshes stay within max_share of the frame time on average."""
+    def recent_frame_ms(self) -> float:
+        """Median ms of the last frames (a JIT compile or a slow frame does not
+        move it), remeshes left out."""
+        return float(np.median(self._recent_ms)) if self._recent_ms else 0.0
+
+    def _schedule_remesh(self, frame_ms: float):
+        """Every [remesh] every frames, the interval stretched so that a
+        remesh costs at most max_share of the frame time over its interval
+        (frames at the recent median)."""
+        self._recent_ms = (self._recent_ms + [frame_ms])[-RECENT_FRAMES:]
         if self.next_remesh is None or self.frame < self.next_remesh:
             return
         self.remesh_now()
-        r, t = self.scene.remesh, self.times
-        frame_ms = (t.frame_ms() * t.frames - t.remesh) / max(t.frames, 1)    # without remeshes
-        need = self.last_remesh_ms * (1.0 - r.max_share) / (r.max_share * max(frame_ms, 1e-3))
+        r = self.scene.remesh
+        need = self.last_remesh_ms * (1.0 - r.max_share) / (r.max_share * max(self.recent_frame_ms(), 1e-3))
         self.next_remesh = self.frame + max(r.every, int(math.ceil(need)))
 
     def _refresh_bound(self, arrays):
@@ -421,7 +429,7 @@ class KnitSim:
         self.times.guard += t_guard * 1e3
         self.times.layers += (t5 - t4) * 1e3
         self.times.frames += 1
-        self._schedule_remesh()
+        self._schedule_remesh((time.perf_counter() - t0) * 1e3)
 
     def _set_substeps(self, substeps: int):
         self.substeps = int(substeps)

@@ -145,7 +145,8 @@ def test_remesh_schedule_keeps_its_share(session):
     t, r = sim.times, sc.remesh
     assert sim.frame >= sc.simulation.settle_frames + r.every
     assert t.per_frame()["remesh"] > 0 and 0 < t.remesh_share() <= 1
-    frame_ms = (t.frame_ms() * t.frames - t.remesh) / t.frames      # without the remeshes
+    frame_ms = sim.recent_frame_ms()                # the median of the last frames, no remesh
+    assert 0 < frame_ms <= np.median(sim._recent_ms) + 1e-9
     gap = sim.next_remesh - sim.frame
     # the next one waits long enough for this one's cost to be max_share of the frames
     assert gap >= r.every and gap >= sim.last_remesh_ms * (1 - r.max_share) / (r.max_share * frame_ms)
