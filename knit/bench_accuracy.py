@@ -576,10 +576,11 @@ def plot_speed_accuracy(result: dict, path: Path) -> None:
     ax.set_yscale("log")
     _plain_ticks(ax)
     ax.set_xlabel("RMS error of the material points against the reference, mm")
-    ax.set_ylabel("ms per frame (simulation, median)")
+    ax.set_ylabel("ms per frame (simulation, median; remeshed: + remesh mean)")
     ref = result["reference"]
-    ax.set_title(f"Speed against accuracy: {result['scene']}, {ref['loops']} loops "
-                 f"(circles: the loop lattice; triangles: remeshed, the adaptive mesh)", fontsize=9)
+    ax.set_title(f"Speed against accuracy: {result['scene']}, {ref['loops']} loops\n"
+                 f"(circles: on the loop lattice; triangles: remeshed, on the adaptive mesh)",
+                 fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
