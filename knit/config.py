@@ -129,7 +129,8 @@ class Remesh:
     max_edge: float = 0.0           # m, the coarsest edge (at least one loop); 0: automatic,
                                     # DEFAULT_MAX_EDGE or one loop, whichever is longer
     refine_angle: float = 0.3       # rad, the normal turn one edge may span (curvature)
-    velocity_weight: float = 10.0   # s, 1 / the velocity difference per metre one edge may span
+    velocity_weight: float = 5.0    # s, 1 / the velocity difference per metre one edge may span
+                                    # (10 refined the walking sweater to 33 % of the lattice)
     loose_scale: float = 1.5        # tension multiplier on the loose layer (>= 1 refines)
     floating_scale: float = 0.5     # tension multiplier on the floating layer (<= 1 coarsens)
     max_aspect: float = 2.5         # longest / shortest edge the field may ask for
