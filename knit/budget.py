@@ -92,7 +92,8 @@ class Candidate:
 
     def label(self) -> str:
         ratios = "/".join(f"{r:.2f}" for r in self.ratios)
-        remesh = "remesh off" if self.remesh is False else f"remesh {self.remesh}"
+        remesh = ("remesh off" if self.remesh is False
+                  else "remesh on" if self.remesh is True else f"remesh {self.remesh}")
         return f"ratios {ratios}, {remesh}"
 
 
@@ -103,9 +104,10 @@ class Front:
     info: dict = dataclasses.field(default_factory=dict)   # scene, clip, arch, quick, measured
     source: str = ""
 
-    def full_physics(self):
-        """The full-physics candidate at the automatic step, if measured."""
-        return next((c for c in self.candidates if c.key == (FULL, False)), None)
+    def full_physics(self, remesh=False):
+        """The full-physics candidate at the automatic step (on the lattice, or
+        remeshed at level `remesh`), if measured."""
+        return next((c for c in self.candidates if c.key == (FULL, remesh)), None)
 
     def to_json(self) -> dict:
         return {"kind": FRONT_KIND, "version": FRONT_VERSION, **self.info,
@@ -238,11 +240,24 @@ def resolve_front(path, arch: str, *, measure=None, log=print) -> Front:
     return front
 
 
+def remesh_level(sim):
+    """The remeshing level a simulation runs at: False on the loop lattice,
+    True where it runs on an adaptive mesh (`sim.mesh`, knit.sim.KnitSim)."""
+    return getattr(sim, "mesh", None) is not None
+
+
 def applicable(candidates, sim) -> list:
-    """The candidates this simulation can run: remeshing levels only where the
-    simulation remeshes (a `set_remesh` method)."""
-    remeshes = hasattr(sim, "set_remesh")
-    return [c for c in candidates if c.remesh is False or remeshes]
+    """The candidates this simulation can run. One that can switch its mesh
+    (a `set_remesh` method) runs every one; else those measured on the mesh it
+    runs on: the remeshed runs where it is remeshed (`--remesh`), the
+    lattice's elsewhere. A front without remeshed runs gives a remeshed
+    simulation the lattice's, their relative costs rescaled online."""
+    if hasattr(sim, "set_remesh"):
+        return list(candidates)
+    level = remesh_level(sim)
+    same = [c for c in candidates if c.remesh == level]
+    return same or [dataclasses.replace(c, remesh=level, name=f"{c.name} (lattice's cost)")
+                    for c in candidates if c.remesh is False]
 
 
 def build_ratios(candidates, default) -> tuple:
@@ -490,7 +505,12 @@ def prior_scale_ms(front: Front, sim) -> float:
     per particle-substep times this garment's particles and the reference's
     substeps (step_factor x this one's)."""
     r = front.reference
-    return (float(r["ns_per_particle_substep"]) * 1e-6 * sim.particle_count * sim.substeps
+    # relative costs are against the reference on the loop lattice, remeshed runs too:
+    # a remeshed simulation's lattice has 2 particles per garment vertex
+    garment = getattr(sim, "garment", None)
+    particles = (2 * garment.vertex_count if remesh_level(sim) and garment is not None
+                 else sim.particle_count)
+    return (float(r["ns_per_particle_substep"]) * 1e-6 * particles * sim.substeps
             * float(r["step_factor"]))
 
 
@@ -503,14 +523,16 @@ class FrameBudget:
                  log=print):
         self.sim, self.front, self.log = sim, front, log
         cands = applicable(front.candidates, sim)
-        full = front.full_physics()
+        full = next((c for c in cands if c.key[0] == FULL), None) or front.full_physics()
         self.controller = BudgetController(cands, budget_ms, scale_ms=prior_scale_ms(front, sim),
                                            settle_cost=full.cost if full else None, tuning=tuning)
         self.events = []
         self.switch_ms = []                # wall time of each re-division, ms
         self.frame_ms = []                 # (frame, ms) of every step seen
         self._last_frame = sim.frame
-        self._remesh_levels = any(c.remesh is not False for c in cands)
+        # a level to switch to only where the simulation can switch its mesh
+        self._remesh_levels = (hasattr(sim, "set_remesh")
+                               and len({c.remesh for c in cands}) > 1)
         self._apply(self.controller.current, self.controller.reason)
         if self.controller.unreachable and not sim.scene.simulation.settle_frames:
             self._warn()                   # else after the settle frames have measured it
@@ -591,7 +613,7 @@ class FrameBudget:
         c = self.controller
         m = c.last_ms
         lines = [f"budget {self.budget_ms:g} ms: {'/'.join(f'{r:.2f}' for r in c.current.ratios)}"
-                 + ("" if c.current.remesh is False else f" remesh {c.current.remesh}"),
+                 + ("" if c.current.remesh is False else (" remeshed" if c.current.remesh is True else f" remesh {c.current.remesh}")),
                  f"  {m:.0f} ms (pred {c.predicted_ms():.0f}), {c.switches} switch"
                  + ("" if c.switches == 1 else "es")
                  if math.isfinite(m) else f"  predicted {c.predicted_ms():.0f} ms"]

@@ -263,6 +263,27 @@ def test_a_reset_measures_afresh():
     assert fb.controller.measuring != SETTLE and fb.current.name == "full, automatic step"
 
 
+def test_a_remeshed_simulation_chooses_among_the_remeshed_runs():
+    """--remesh --budget-ms: the front's remeshed runs are the candidates (their
+    costs measured on the adaptive mesh), named so in the record; a front
+    without remeshed runs falls back to the lattice's."""
+    from dataclasses import replace as dc_replace
+    from knit.budget import applicable
+    lattice = candidates()
+    remeshed = [dc_replace(c, remesh=True, cost=0.4 * c.cost, rms_error_mm=c.rms_error_mm + 1.0)
+                for c in lattice]
+    fr = Front(candidates=lattice + remeshed, reference=front().reference)
+    plain, adaptive = FakeSim(true_costs(), lambda f: 1.0), FakeSim(true_costs(), lambda f: 1.0)
+    adaptive.mesh = object()
+    assert all(c.remesh is False for c in applicable(fr.candidates, plain))
+    assert all(c.remesh is True for c in applicable(fr.candidates, adaptive))
+    assert len(applicable(lattice, adaptive)) == len(lattice)          # no remeshed runs: fallback
+    fb = FrameBudget(adaptive, fr, 1e9, log=lambda *_: None)
+    assert fb.current.remesh is True and fb.events[0]["remesh"] is True
+    # the least error among the remeshed runs, with a budget that allows them all
+    assert fb.current.rms_error_mm == min(c.rms_error_mm for c in remeshed)
+
+
 def test_build_ratios_splits_with_a_loose_layer():
     cands = candidates()
     assert build_ratios(cands, (0.35, 0.30, 0.35)) == (0.35, 0.30, 0.35)
