@@ -471,6 +471,38 @@ def _split_sweep(st: _State) -> np.ndarray:
     return changed
 
 
+def _quad(f: np.ndarray, con: "Connectivity", e: np.ndarray):
+    """The two faces of interior edges e and their quad: (f0, f1, i, j, k, l),
+    edge i-j, k across it in f0 = (i, j, k), l across it in f1."""
+    f0, k0 = con.edge_faces[e, 0], con.edge_slot[e, 0]
+    f1, k1 = con.edge_faces[e, 1], con.edge_slot[e, 1]
+    i, j, k = f[f0, k0], f[f0, (k0 + 1) % 3], f[f0, (k0 + 2) % 3]
+    return f0, f1, i, j, k, f[f1, (k1 + 2) % 3]
+
+
+def _edge_is_new(con: "Connectivity", nv: int, k: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """(n,) bool: no edge k-l exists yet (one could only off a planar embedding)."""
+    keys = con.edges[:, 0] * nv + con.edges[:, 1]
+    kl = np.minimum(k, l) * nv + np.maximum(k, l)
+    pos = np.clip(np.searchsorted(keys, kl), 0, len(keys) - 1)
+    return keys[pos] != kl
+
+
+def _apply_flips(st: "_State", f: np.ndarray, quad, c: np.ndarray, priority: np.ndarray) -> np.ndarray:
+    """Flip the candidate edges c of `quad` (_quad's tuple) that share no face,
+    lowest `priority` first (greedy independent set): i-j becomes k-l, the
+    faces (k, i, l) and (l, j, k) in place of f0, f1. Returns the flipped ones."""
+    f0, f1, i, j, k, l = quad
+    rep = np.repeat(np.arange(len(c)), 2)
+    claim = np.stack([f0[c], f1[c]], axis=1).ravel()
+    pick = c[_greedy_independent(np.argsort(priority[c], kind="stable"), _Claims(rep, claim))]
+    faces = f.copy()
+    faces[f0[pick]] = np.stack([k[pick], i[pick], l[pick]], axis=1)
+    faces[f1[pick]] = np.stack([l[pick], j[pick], k[pick]], axis=1)
+    st.faces = faces
+    return pick
+
+
 def delaunay_violation(ui, uj, uk, ul, M):
     """Narain et al. 2012, sec. 4.2: edge ij between faces (i, j, k) and (j, i, l)
     is anisotropically Delaunay in the metric M when the angles at k and l, both
@@ -503,10 +535,7 @@ def _flip_sweep(st: _State, guard: bool = False, near: np.ndarray | None = None)
         mark[near] = True
         inner &= mark[con.edge_faces[:, 0]] | mark[np.maximum(con.edge_faces[:, 1], 0)]
     e = np.nonzero(inner)[0]
-    f0, k0 = con.edge_faces[e, 0], con.edge_slot[e, 0]
-    f1, k1 = con.edge_faces[e, 1], con.edge_slot[e, 1]
-    i, j, k = f[f0, k0], f[f0, (k0 + 1) % 3], f[f0, (k0 + 2) % 3]
-    l = f[f1, (k1 + 2) % 3]
+    f0, f1, i, j, k, l = _quad(f, con, e)
     u = st.u
     M = 0.25 * (st.R[i] + st.R[j] + st.R[k] + st.R[l])
     bad = delaunay_violation(u[i], u[j], u[k], u[l], M)
@@ -514,22 +543,10 @@ def _flip_sweep(st: _State, guard: bool = False, near: np.ndarray | None = None)
     if guard:
         F_kl = edge_metric(st.R[k], st.R[l], u[l] - u[k])
         ok &= F_kl <= np.maximum(1.0, edge_metric(st.R[i], st.R[j], u[j] - u[i]))
-    # the new edge k-l must not exist already (possible only off a planar embedding)
-    nv = len(u)
-    keys = con.edges[:, 0] * nv + con.edges[:, 1]
-    kl = np.minimum(k, l) * nv + np.maximum(k, l)
-    pos = np.clip(np.searchsorted(keys, kl), 0, len(keys) - 1)
-    ok &= keys[pos] != kl
+    ok &= _edge_is_new(con, len(u), k, l)
     if not ok.any():
         return np.zeros(0, np.int64)
-    c = np.nonzero(ok)[0]
-    rep = np.repeat(np.arange(len(c)), 2)
-    claim = np.stack([f0[c], f1[c]], axis=1).ravel()
-    pick = c[_greedy_independent(np.argsort(bad[c], kind="stable"), _Claims(rep, claim))]
-    faces = f.copy()
-    faces[f0[pick]] = np.stack([k[pick], i[pick], l[pick]], axis=1)
-    faces[f1[pick]] = np.stack([l[pick], j[pick], k[pick]], axis=1)
-    st.faces = faces
+    pick = _apply_flips(st, f, (f0, f1, i, j, k, l), np.nonzero(ok)[0], bad)
     changed = np.concatenate([f0[pick], f1[pick]])
     st.touch(changed)
     return changed
@@ -564,30 +581,16 @@ def _quality_flips(st: _State, min_sine: float, max_sweeps: int = 16) -> int:
         e = e[(fs[f0] < min_sine) | (fs[f1] < min_sine)]
         if len(e) == 0:
             break
-        f0, k0 = con.edge_faces[e, 0], con.edge_slot[e, 0]
-        f1, k1 = con.edge_faces[e, 1], con.edge_slot[e, 1]
-        i, j, k = f[f0, k0], f[f0, (k0 + 1) % 3], f[f0, (k0 + 2) % 3]
-        l = f[f1, (k1 + 2) % 3]
+        f0, f1, i, j, k, l = _quad(f, con, e)
         before = np.minimum(fs[f0], fs[f1])
         after = np.minimum(_min_sine(u[k], u[i], u[l]), _min_sine(u[l], u[j], u[k]))
         ok = (after > before * (1 + 1e-9)) & _shape_ok(u[k], u[i], u[l]) & _shape_ok(u[l], u[j], u[k])
         ok &= edge_metric(st.R[k], st.R[l], u[l] - u[k]) <= 1.0
-        nv = len(u)
-        keys = con.edges[:, 0] * nv + con.edges[:, 1]
-        kl = np.minimum(k, l) * nv + np.maximum(k, l)
-        pos = np.clip(np.searchsorted(keys, kl), 0, len(keys) - 1)
-        ok &= keys[pos] != kl
+        ok &= _edge_is_new(con, len(u), k, l)
         c = np.nonzero(ok)[0]
         if len(c) == 0:
             break
-        rep_ = np.repeat(np.arange(len(c)), 2)
-        claim = np.stack([f0[c], f1[c]], axis=1).ravel()
-        pick = c[_greedy_independent(np.argsort(before[c], kind="stable"), _Claims(rep_, claim))]
-        faces = f.copy()
-        faces[f0[pick]] = np.stack([k[pick], i[pick], l[pick]], axis=1)
-        faces[f1[pick]] = np.stack([l[pick], j[pick], k[pick]], axis=1)
-        st.faces = faces
-        total += len(pick)
+        total += len(_apply_flips(st, f, (f0, f1, i, j, k, l), c, before))
     return total
 
 
