@@ -516,16 +516,23 @@ def params_from_scene(scene) -> RemeshParams:
                         max_aspect=r.max_aspect, min_angle_deg=r.min_angle)
 
 
-def remesh_summary(sim) -> tuple[dict, RemeshResult]:
-    """Remesh a KnitSim's garment in its current state (inner layer, its
-    layers' labels) and say how it went: info --json --remesh's record."""
+def remesh_current(sim) -> tuple[GarmentRemesher, RemeshResult]:
+    """Remesh a KnitSim's loop-lattice garment in its current state (inner
+    layer, velocities, its layers' labels): the remesher and its result."""
     V = sim.vertex_count
     remesher = GarmentRemesher(sim.garment, params_from_scene(sim.scene),
                                sim.scene.material.areal_density)
     x = sim.model.positions()[:V].astype(np.float64)
     v = sim.model.velocities()[:V].astype(np.float64)
     labels = sim.layers.labels if sim.layers is not None else None
-    res = remesher.first(x, v, labels)
+    return remesher, remesher.first(x, v, labels)
+
+
+def remesh_summary(sim) -> tuple[dict, RemeshResult]:
+    """Remesh a KnitSim's garment in its current state (remesh_current) and
+    say how it went: info --json --remesh's record."""
+    V = sim.vertex_count
+    remesher, res = remesh_current(sim)
     m0 = float(np.sum(sim.builder.arrays().mass))
     m1 = float(np.sum(remesher.masses(res.mesh)))
     rec = {"vertices_uniform": int(V), "vertices_adaptive": int(res.mesh.vertex_count),

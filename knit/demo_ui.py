@@ -517,14 +517,9 @@ class LessonMesh:
 
     def __init__(self, sim):
         import taichi as ti
-        from knit.adaptive import GarmentRemesher, params_from_scene
+        from knit.adaptive import remesh_current
         t0 = time.perf_counter()
-        V = sim.vertex_count
-        remesher = GarmentRemesher(sim.garment, params_from_scene(sim.scene),
-                                   sim.scene.material.areal_density)
-        x = sim.model.positions()[:V].astype(np.float64)
-        v = sim.model.velocities()[:V].astype(np.float64)
-        res = remesher.first(x, v, sim.layers.labels if sim.layers is not None else None)
+        _, res = remesh_current(sim)
         self.transfer = res.transfer.tocsr()
         faces = np.asarray(res.mesh.faces, np.int64)
         edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]],

@@ -797,21 +797,19 @@ def fig_adaptive(ctx: Context):
     plt = _plt()
     from matplotlib.collections import PolyCollection
     from matplotlib.patches import Patch
-    from knit.adaptive import GarmentRemesher, params_from_scene
+    from knit.adaptive import remesh_current
     from knit.layers import NAMES
     from knit.render import LAYER_COLORS
     sim = ctx.sim
     V = sim.vertex_count
     x = sim.model.positions().astype(np.float64)
-    remesher = GarmentRemesher(sim.garment, params_from_scene(sim.scene),
-                               sim.scene.material.areal_density)
     labels = np.asarray(sim.layers.labels, np.int64)
-    res = remesher.first(x[:V], sim.model.velocities()[:V].astype(np.float64), labels)
+    remesher, res = remesh_current(sim)
     T = res.transfer.tocsr()
     outer = T @ x[V:]                                   # the adaptive mesh on the outer layer
     # each new vertex takes the layer of the lattice vertex that weighs most in it
-    new_label = np.array([labels[T.indices[T.indptr[i]:T.indptr[i + 1]][
-        np.argmax(T.data[T.indptr[i]:T.indptr[i + 1]])]] for i in range(T.shape[0])])
+    # (as HybridLayers.remap)
+    new_label = labels[np.asarray(T.argmax(axis=1)).ravel()]
     F_new = np.asarray(res.mesh.faces, np.int64)
     face_lab = lambda lab, F: np.array([np.bincount(lab[f], minlength=3).argmax() for f in F])
     body = (sim.body_vertices(), sim.avatar.rest_mesh()[1], (0.8, 0.76, 0.7))
