@@ -29,7 +29,7 @@ from knit.hybrid import SC_MAX_PAIRS, HybridLayers, single_layer, splits
 from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
-from ti_kernels.collision import N_PLANES, max_penetration, select_contacts
+from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, select_contacts
 from ti_kernels.garment_step import garment_substeps, hybrid_substeps
 from ti_kernels.self_collision import extra_stiffness
 
@@ -93,6 +93,7 @@ class Proxy:
         self.rb = ti.field(ti.f32, shape=n)
         self.move_r = ti.Matrix.field(3, 3, ti.f32, shape=n)
         self.move_t = ti.Vector.field(3, ti.f32, shape=n)
+        self.bound = ti.Vector.field(4, ti.f32, shape=n)   # (P,) vec4: ball centre m, radius m
         self._end = None
 
     def begin_frame(self, a1, b1, ra, rb, bone_mats):
@@ -105,12 +106,14 @@ class Proxy:
             self._end = (a1, b1, bone_mats)
             self.ra.from_numpy(np.asarray(ra, np.float32))
             self.rb.from_numpy(np.asarray(rb, np.float32))
+            self._radii = np.maximum(np.asarray(ra, np.float64), np.asarray(rb, np.float64))
         a0, b0, m0 = self._end
         self.a0.from_numpy(a0), self.b0.from_numpy(b0)
         self.a1.from_numpy(a1), self.b1.from_numpy(b1)
         move = bone_mats @ np.linalg.inv(m0)                  # (P,4,4) start -> end
         self.move_r.from_numpy(move[:, :3, :3].astype(np.float32))
         self.move_t.from_numpy(move[:, :3, 3].astype(np.float32))
+        self.bound.from_numpy(bounding_balls(a0, b0, a1, b1, self._radii))
         self._end = (a1, b1, bone_mats)
 
     def reset(self):
@@ -442,7 +445,7 @@ class KnitSim:
             self.integrator.refresh_accelerations(m, self.gravity, mat.damping)
         decay = math.exp(-mat.air_damping * self.dt)
         select_contacts(m.x, m.v, m.particle_count, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb,
-                        p.move_r, p.move_t, p.n, sim.collision_margin, self.frame_dt,
+                        p.move_r, p.move_t, p.bound, p.n, sim.collision_margin, self.frame_dt,
                         self.plane0, self.plane1, self.plane_v)
         if hybrid is None:
             hybrid = self.layers is not None and self.layers.active

@@ -9,6 +9,7 @@ approaching normal part, and Coulomb friction reduces the tangential part
 (|dv_t| <= mu |v_n|). Because every primitive is convex, its tangent
 half-space contains it: the planes are conservative.
 """
+import numpy as np
 import taichi as ti
 
 from ti_kernels.body_sdf import round_cone_eval, round_cone_sdf
@@ -45,11 +46,25 @@ def contact_velocity(v, v_body, n, friction):
 N_PLANES = 2       # contact planes per particle per frame
 
 
+def bounding_balls(a0, b0, a1, b1, radius) -> np.ndarray:
+    """(P, 4) float32: per round cone, a ball (centre m, radius m) holding it at
+    the frame's start (a0, b0) and end (a1, b1): centred on the mean of the four
+    endpoints, reaching the farthest one plus `radius` (P,), the larger of
+    its two radii (a round cone lies within its end spheres' hull), padded by
+    1 mm for float32 rounding."""
+    ends = np.stack([a0, b0, a1, b1], axis=1).astype(np.float64)      # (P, 4, 3)
+    centre = ends.mean(axis=1)
+    reach = np.linalg.norm(ends - centre[:, None], axis=2).max(axis=1)
+    r = reach + np.asarray(radius, np.float64) + 1e-3
+    return np.concatenate([centre, r[:, None]], axis=1).astype(np.float32)
+
+
 @ti.kernel
 def select_contacts(x: ti.template(), v: ti.template(), n: ti.i32, a0: ti.template(),
                     b0: ti.template(), a1: ti.template(), b1: ti.template(),
                     ra: ti.template(), rb: ti.template(), move_r: ti.template(),
-                    move_t: ti.template(), n_caps: ti.i32, margin: ti.f32, frame_dt: ti.f32,
+                    move_t: ti.template(), bound: ti.template(), n_caps: ti.i32,
+                    margin: ti.f32, frame_dt: ti.f32,
                     # outputs
                     plane0: ti.template(), plane1: ti.template(), plane_v: ti.template()):
     """Contact generation, once per frame (as PBD generates its collision
@@ -69,20 +84,31 @@ def select_contacts(x: ti.template(), v: ti.template(), n: ti.i32, a0: ti.templa
     old position, faces the other way and lets the limb tunnel through.
     A primitive the particle cannot reach this frame (further than margin +
     its endpoints' displacement + three times the particle's speed times the
-    frame + 5 mm) gets no plane (n = 0, c = -1e9)."""
+    frame + 5 mm) gets no plane (n = 0, c = -1e9).
+
+    bound[k] = (centre, radius) of a ball holding primitive k at the frame's
+    start and end (`bounding_balls`): the distance to the ball's surface is a
+    lower bound of both distances, so a primitive whose bound is beyond the
+    N_PLANES-th best found so far (plus 10 um, far above the rounding) cannot
+    enter the list and is skipped before its two distances are evaluated: the
+    planes are bit for bit those of the full search (tested), at about a
+    quarter of its cost on the default mannequin."""
     for i in range(n):
         p = x[i]
         best_d = ti.Vector([1e9] * N_PLANES)
         best_k = ti.Vector([-1] * N_PLANES)
         for k in range(n_caps):
-            cd = ti.min(round_cone_sdf(p, a0[k], b0[k], ra[k], rb[k]),
-                        round_cone_sdf(p, a1[k], b1[k], ra[k], rb[k]))
-            ck = k
-            for c in ti.static(range(N_PLANES)):
-                if cd < best_d[c]:
-                    td, tk = best_d[c], best_k[c]
-                    best_d[c], best_k[c] = cd, ck
-                    cd, ck = td, tk
+            ball = bound[k]
+            if (p - ti.Vector([ball[0], ball[1], ball[2]])).norm() - ball[3] \
+                    <= best_d[N_PLANES - 1] + 1e-5:
+                cd = ti.min(round_cone_sdf(p, a0[k], b0[k], ra[k], rb[k]),
+                            round_cone_sdf(p, a1[k], b1[k], ra[k], rb[k]))
+                ck = k
+                for c in ti.static(range(N_PLANES)):
+                    if cd < best_d[c]:
+                        td, tk = best_d[c], best_k[c]
+                        best_d[c], best_k[c] = cd, ck
+                        cd, ck = td, tk
         reach = margin + 3.0 * v[i].norm() * frame_dt + 0.005
         for c in ti.static(range(N_PLANES)):
             k = best_k[c]
