@@ -189,6 +189,11 @@ class RemeshParams:
     max_aspect    longest over shortest edge the tensor may ask for
     margin        collapse hysteresis of knit.remesh
     min_angle_deg no collapse may make a triangle with a smaller angle
+    coarseness    >= 1: the field asks every edge this many times longer (the
+                  lengths min_edge, max_edge, refine_angle's span and the
+                  velocity term's all scaled by it: the tensor divided by its
+                  square, the clamps too); the level the frame-budget
+                  controller switches (knit.budget)
     """
     min_edge: float
     max_edge: float
@@ -198,6 +203,7 @@ class RemeshParams:
     max_aspect: float = 2.5
     margin: float = 0.2
     min_angle_deg: float = 12.0
+    coarseness: float = 1.0
 
 
 @dataclass
@@ -348,14 +354,15 @@ class GarmentRemesher:
         """Per chart (n,2,2) tension tensors from the current shape x, velocity
         v and layer labels (see knit.remesh.tension_field)."""
         p = self.params
+        k = float(p.coarseness)                      # every length the field asks for, x k
         normals = rm._vertex_normals(x, mesh.faces)
         out = []
         for c in mesh.charts:
             cm = rm.RemeshMesh(x[c.vertex], c.u, v[c.vertex], c.faces)
             G = rm.surface_metric(mesh.X[c.vertex], c.u, c.faces)
             out.append(rm.tension_field(
-                cm, curvature_weight=1.0 / p.refine_angle, velocity_weight=p.velocity_weight,
-                min_edge=p.min_edge, max_edge=p.max_edge,
+                cm, curvature_weight=1.0 / (k * p.refine_angle), velocity_weight=p.velocity_weight / k,
+                min_edge=k * p.min_edge, max_edge=k * p.max_edge,
                 layer=None if labels is None else labels[c.vertex], layer_scale=p.layer_scale,
                 normals=normals[c.vertex], metric=G, max_aspect=p.max_aspect))
         return out
@@ -513,7 +520,8 @@ def params_from_scene(scene) -> RemeshParams:
                         max_edge=remesh_max_edge(scene), refine_angle=r.refine_angle,
                         velocity_weight=r.velocity_weight,
                         layer_scale=(1.0, r.floating_scale, r.loose_scale),
-                        max_aspect=r.max_aspect, min_angle_deg=r.min_angle)
+                        max_aspect=r.max_aspect, min_angle_deg=r.min_angle,
+                        coarseness=r.coarseness)
 
 
 def remesh_current(sim) -> tuple[GarmentRemesher, RemeshResult]:

@@ -60,6 +60,8 @@ VARIANTS = (                    # (name, ratios tight/floating/loose)
 )
 REFERENCE = "reference"
 REMESHED = ", remeshed"          # the name suffix of a variant's run on the adaptive mesh
+COARSE = 2.0                     # the coarser remeshing level also measured (RemeshParams.coarseness)
+COARSE_VARIANTS = ("hybrid 0.35/0.30/0.35", "full, automatic step")   # ... for these variants
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -213,13 +215,20 @@ def _quiet() -> bool:
     return os.environ.get("KNITSIM_PROGRESS") == "0"
 
 
+def _mesh_record(sim) -> dict:
+    """remesh: on the adaptive mesh or not; remesh_coarseness: its level."""
+    if sim.mesh is None:
+        return {"remesh": False}
+    return {"remesh": True, "remesh_coarseness": float(sim.remesh_coarseness)}
+
+
 def _record(name, sim, ratios, times_s, stage_ms, acc: Accuracy, substeps) -> dict:
     physical = int(sim.layers.n_phys) if sim.layers.active else int(sim.particle_count)
     t = sim.times
     remesh = {"remeshes": int(t.remeshes), "remesh_ms_per_frame": t.remesh / max(t.frames, 1),
               "remesh_share": float(t.remesh_share()),
               "startup_remesh_ms": float(sim.remesh_ms)} if sim.mesh is not None else {}
-    return {"name": name, "ratios": [float(r) for r in ratios], "remesh": sim.mesh is not None,
+    return {"name": name, "ratios": [float(r) for r in ratios], **_mesh_record(sim),
             "vertices": int(sim.vertex_count), **remesh,
             "loops": int(sim.garment.loop_count), "particles": physical,
             "particles_total": int(sim.particle_count), "substeps": int(substeps),
@@ -239,7 +248,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     from knit.yarn import time_update
     builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
                   unit="sim", disable=_quiet())
-    builds.total += len(VARIANTS)
+    builds.total += len(VARIANTS) + len(COARSE_VARIANTS)
     sims = []
     with shared_build():
         for name, ratios in VARIANTS:
@@ -250,6 +259,13 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
             sims.append((name + REMESHED, ratios,
                          KnitSim(scene, clip, ratios=ratios, remesh=True)))
             builds.update()
+        coarse = dataclasses.replace(scene, remesh=dataclasses.replace(
+            scene.remesh, coarseness=COARSE * scene.remesh.coarseness))
+        for name, ratios in VARIANTS:                     # ... and remeshed coarser
+            if name in COARSE_VARIANTS:
+                sims.append((f"{name}{REMESHED} x{COARSE:g}", ratios,
+                             KnitSim(coarse, clip, ratios=ratios, remesh=True)))
+                builds.update()
         ref = KnitSim(scene, clip, substeps=REF_STEP_FACTOR * full_auto.substeps,
                       ratios=(1.0, 0.0, 0.0))
         builds.update()
@@ -298,7 +314,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
         if sim.mesh is not None and len(rows):     # the remeshes' mean, not their median (zero)
             stage["remesh"] = float(np.mean(rows[:, STAGES.index("remesh")]))
         if name in failed:
-            rec = {"name": name, "ratios": list(ratios), "remesh": sim.mesh is not None,
+            rec = {"name": name, "ratios": list(ratios), **_mesh_record(sim),
                    "error": failed[name]}
             records.append(rec)
             continue
@@ -520,13 +536,13 @@ def table1(result: dict) -> str:
     for r in result["runs"]:
         if "ms_per_frame" not in r:
             lines.append(f"| {'/'.join(f'{x:g}' for x in r['ratios'])} | "
-                         f"{'adaptive' if r['remesh'] else 'lattice'} | failed: {r['error']} |"
+                         f"{_mesh_label(r)} | failed: {r['error']} |"
                          + " |" * 14)
             continue
         s = r["stage_ms"]
         vs_full = full["ms_per_frame"] / r["ms_per_frame"] if full else float("nan")
         label = "/".join(f"{x:g}" for x in r["ratios"]) + (" (reference)" if r["name"] == REFERENCE else "")
-        mesh = "adaptive" if r["remesh"] else "lattice"
+        mesh = _mesh_label(r)
         lines.append(f"| {label} | {mesh} | {r['vertices']} | {r['particles']} | {r['substeps']} | "
                      f"{r['ms_per_frame']:.1f} | {s['physics']:.1f} | {s['near_rigid']:.1f} | "
                      f"{s['remesh']:.1f} | {s['yarn']:.1f} | "
@@ -554,6 +570,14 @@ def _plain_ticks(ax, x: bool = False):
     for a in axes:
         a.set_major_formatter(fmt)
         a.set_minor_formatter(minor)
+
+
+def _mesh_label(r: dict) -> str:
+    """lattice, adaptive, or adaptive xC at a coarser remeshing level."""
+    if not r.get("remesh"):
+        return "lattice"
+    c = float(r.get("remesh_coarseness", 1.0))
+    return "adaptive" if c == 1.0 else f"adaptive x{c:g}"
 
 
 def plot_speed_accuracy(result: dict, path: Path) -> None:

@@ -93,7 +93,7 @@ class Candidate:
     def label(self) -> str:
         ratios = "/".join(f"{r:.2f}" for r in self.ratios)
         remesh = ("remesh off" if self.remesh is False
-                  else "remesh on" if self.remesh is True else f"remesh {self.remesh}")
+                  else "remesh on" if self.remesh is True else f"remeshed x{self.remesh:g}")
         return f"ratios {ratios}, {remesh}"
 
 
@@ -125,7 +125,8 @@ def front_from_bench(result: dict) -> Front:
         ref = result["reference"]
         ref_ms = float(ref["ms_per_frame"])
         cands = [Candidate(name=str(r["name"]), ratios=tuple(float(x) for x in r["ratios"]),
-                           remesh=r.get("remesh", False), cost=float(r["ms_per_frame"]) / ref_ms,
+                           remesh=level_of(r.get("remesh", False), r.get("remesh_coarseness")),
+                           cost=float(r["ms_per_frame"]) / ref_ms,
                            rms_error_mm=float(r["rms_error_mm"]),
                            ms_per_frame=float(r["ms_per_frame"]))
                  for r in result["runs"] if "ms_per_frame" in r and r["name"] != REFERENCE_NAME]
@@ -240,22 +241,40 @@ def resolve_front(path, arch: str, *, measure=None, log=print) -> Front:
     return front
 
 
+def level_of(remesh, coarseness=1.0):
+    """A candidate's remeshing level from a run's record: False on the loop
+    lattice; True on the adaptive mesh at coarseness 1; else the coarseness."""
+    if not remesh:
+        return False
+    c = float(coarseness if coarseness is not None else 1.0)
+    return True if c == 1.0 else c
+
+
 def remesh_level(sim):
-    """The remeshing level a simulation runs at: False on the loop lattice,
-    True where it runs on an adaptive mesh (`sim.mesh`, knit.sim.KnitSim)."""
-    return getattr(sim, "mesh", None) is not None
+    """The remeshing level a simulation runs at (level_of): False on the loop
+    lattice, True or its coarseness on an adaptive mesh (`sim.mesh`,
+    `sim.remesh_coarseness`, knit.sim.KnitSim)."""
+    if getattr(sim, "mesh", None) is None:
+        return False
+    return level_of(True, getattr(sim, "remesh_coarseness", 1.0))
 
 
 def applicable(candidates, sim) -> list:
-    """The candidates this simulation can run. One that can switch its mesh
-    (a `set_remesh` method) runs every one; else those measured on the mesh it
-    runs on: the remeshed runs where it is remeshed (`--remesh`), the
-    lattice's elsewhere. A front without remeshed runs gives a remeshed
-    simulation the lattice's, their relative costs rescaled online."""
-    if hasattr(sim, "set_remesh"):
-        return list(candidates)
+    """The candidates this simulation can run: those measured on the mesh it
+    runs on. On the loop lattice, the lattice's. On an adaptive mesh, the
+    remeshed runs: at every level measured where the simulation can switch
+    its remeshing level (a `set_remesh` method, knit.sim.KnitSim), else at
+    its own. The mesh itself (lattice or adaptive) is chosen at start-up
+    (--remesh): nothing carries a remeshed garment back to the lattice. A
+    front without remeshed runs gives a remeshed simulation the lattice's,
+    their relative costs rescaled online."""
     level = remesh_level(sim)
-    same = [c for c in candidates if c.remesh == level]
+    if level is False:
+        same = [c for c in candidates if c.remesh is False]
+    elif hasattr(sim, "set_remesh"):
+        same = [c for c in candidates if c.remesh is not False]
+    else:
+        same = [c for c in candidates if c.remesh == level]
     return same or [dataclasses.replace(c, remesh=level, name=f"{c.name} (lattice's cost)")
                     for c in candidates if c.remesh is False]
 
@@ -517,7 +536,8 @@ def prior_scale_ms(front: Front, sim) -> float:
 class FrameBudget:
     """The controller on a live simulation: `after_step(ms)` per frame (the
     wall time of `sim.step()`), its choices applied with `sim.set_ratios`
-    (and `sim.set_remesh` once remeshing exists); `events` is the record."""
+    and, on an adaptive mesh, `sim.set_remesh` (the remeshing level);
+    `events` is the record."""
 
     def __init__(self, sim, front: Front, budget_ms: float, *, tuning: Tuning | None = None,
                  log=print):
@@ -530,8 +550,8 @@ class FrameBudget:
         self.switch_ms = []                # wall time of each re-division, ms
         self.frame_ms = []                 # (frame, ms) of every step seen
         self._last_frame = sim.frame
-        # a level to switch to only where the simulation can switch its mesh
-        self._remesh_levels = (hasattr(sim, "set_remesh")
+        # a level to switch to only where the simulation can switch its remeshing level
+        self._remesh_levels = (hasattr(sim, "set_remesh") and remesh_level(sim) is not False
                                and len({c.remesh for c in cands}) > 1)
         self._apply(self.controller.current, self.controller.reason)
         if self.controller.unreachable and not sim.scene.simulation.settle_frames:
@@ -613,7 +633,7 @@ class FrameBudget:
         c = self.controller
         m = c.last_ms
         lines = [f"budget {self.budget_ms:g} ms: {'/'.join(f'{r:.2f}' for r in c.current.ratios)}"
-                 + ("" if c.current.remesh is False else (" remeshed" if c.current.remesh is True else f" remesh {c.current.remesh}")),
+                 + ("" if c.current.remesh is False else (" remeshed" if c.current.remesh is True else f" remeshed x{c.current.remesh:g}")),
                  f"  {m:.0f} ms (pred {c.predicted_ms():.0f}), {c.switches} switch"
                  + ("" if c.switches == 1 else "es")
                  if math.isfinite(m) else f"  predicted {c.predicted_ms():.0f} ms"]

@@ -136,6 +136,9 @@ class Remesh:
     max_aspect: float = 2.5         # longest / shortest edge the field may ask for
     min_angle: float = 12.0         # degrees, no collapse makes a smaller angle
     max_share: float = 0.15         # share of the frame time remeshing may take on average
+    coarseness: float = 1.0         # >= 1: every edge the tension field asks for this many
+                                    # times longer (the finest: this many loops); the
+                                    # frame-budget controller switches it online
 
 
 @dataclass(kw_only=True)
@@ -244,6 +247,8 @@ def _check_value(where: str, key: str, default, value):
             raise SceneError(f"{where}: {key}: must be >= 0, got {value!r}")
     elif value <= 0:
         raise SceneError(f"{where}: {key}: must be > 0, got {value!r}")
+    if key == "remesh.coarseness" and value < 1:
+        raise SceneError(f"{where}: {key}: must be >= 1 (1: edges down to one loop), got {value!r}")
     return type(default)(value)
 
 

@@ -267,6 +267,42 @@ class KnitSim:
         self.last_remesh_ms = ms
         return res
 
+    @property
+    def remesh_coarseness(self) -> float | None:
+        """The remeshing level now (knit.adaptive.RemeshParams.coarseness: 1 the
+        scene's field, 2 every edge twice as long); None on the loop lattice."""
+        return None if self.mesh is None else float(self.remesher.params.coarseness)
+
+    def set_remesh(self, level):
+        """Switch the remeshing level online (the frame-budget controller):
+        `level` True for coarseness 1, or a coarseness >= 1. The garment is
+        remeshed now at the new level, from the current state (remesh_now: the
+        state carried over, the layers remapped, the yarn re-embedded), and the
+        schedule starts again from this frame. Only between adaptive meshes: a
+        simulation on the loop lattice (remesh=False) stays on it, and `level`
+        False cannot take a remeshed one back (ValueError for both)."""
+        import dataclasses
+        if level is False or level is None:
+            if self.mesh is None:
+                return None
+            raise ValueError("set_remesh: a remeshed simulation cannot go back to the loop lattice")
+        if self.mesh is None:
+            raise ValueError("set_remesh: this simulation runs on the loop lattice (start it "
+                             "with remesh=True, --remesh, to switch remeshing levels)")
+        c = 1.0 if level is True else float(level)
+        if not (math.isfinite(c) and c >= 1.0):
+            raise ValueError(f"set_remesh: coarseness must be >= 1, got {level!r}")
+        if c == self.remesh_coarseness:
+            return None
+        old = self.remesher.params
+        self.remesher.params = dataclasses.replace(old, coarseness=c)
+        res = self.remesh_now()
+        if res is None:                          # beyond capacity: keep the level it has
+            self.remesher.params = old
+            return None
+        self.next_remesh = self.frame + max(self.scene.remesh.every, 1)
+        return res
+
     def recent_frame_ms(self) -> float:
         """Median ms of the last frames (a JIT compile or a slow frame does not
         move it), remeshes left out."""
@@ -544,6 +580,7 @@ class KnitSim:
                 "max_F": float(max(res.max_F, res.max_F_locked)),
                 "min_angle_deg": float(res.min_angle_deg),
                 "mass_change_rel": (m1 - self.lattice_mass) / self.lattice_mass,
+                "coarseness": float(self.remesh_coarseness),
                 "ms": float(self.remesh_ms), "substeps": int(self.substeps),
                 "remeshes": int(t.remeshes), "remesh_ms_avg": t.remesh / max(t.remeshes, 1),
                 "share": float(t.remesh_share())}

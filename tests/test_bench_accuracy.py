@@ -58,6 +58,12 @@ def test_schema(quick):
         elif "ms_per_frame" in r:
             assert r["vertices"] == lattice and r["stage_ms"]["remesh"] == 0
     assert d["peers"][0]["particles"] > 0 and d["core"]["ns_per_particle_substep"] > 0
+    # the coarser remeshing level (the controller's other level): fewer vertices
+    by = {(tuple(r["ratios"]), r.get("remesh_coarseness")): r for r in d["runs"] if r["remesh"]}
+    for want in ((0.35, 0.30, 0.35), (1.0, 0.0, 0.0)):
+        fine, coarse = by[(want, 1.0)], by[(want, 2.0)]
+        if "ms_per_frame" in fine and "ms_per_frame" in coarse:
+            assert coarse["vertices"] < fine["vertices"]
 
 
 def test_reference_and_full_auto_errors(quick):
@@ -126,6 +132,7 @@ def test_budget_picks_and_the_saved_front(quick):
     assert len(saved) == 1 and str(saved[0]) in stdout
     front = load_front(saved[0])
     assert {c.name for c in front.candidates} == {r["name"] for r in runs}
+    assert {c.remesh for c in front.candidates} == {False, True, 2.0}      # the three levels
     for c in front.candidates:
         r = next(r for r in runs if r["name"] == c.name)
         assert c.cost == pytest.approx(r["ms_per_frame"] / d["reference"]["ms_per_frame"])

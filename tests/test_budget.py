@@ -284,6 +284,56 @@ def test_a_remeshed_simulation_chooses_among_the_remeshed_runs():
     assert fb.current.rms_error_mm == min(c.rms_error_mm for c in remeshed)
 
 
+class LevelSim(FakeSim):
+    """A FakeSim on an adaptive mesh that can switch its remeshing level: its
+    true cost is the ratios' times level_cost[coarseness]."""
+
+    def __init__(self, level_cost, *args, **kw):
+        super().__init__(*args, **kw)
+        self.mesh, self.remesh_coarseness, self.level_cost = object(), 1.0, level_cost
+        self.levels = []
+
+    def set_remesh(self, level):
+        assert level is not False                    # never asked back to the lattice
+        self.remesh_coarseness = 1.0 if level is True else float(level)
+        self.levels.append(self.remesh_coarseness)
+
+    def step(self) -> float:
+        return super().step() * self.level_cost[self.remesh_coarseness]
+
+
+def test_a_remeshed_simulation_switches_its_remeshing_level_to_meet_the_budget():
+    """Levels True (coarseness 1) and 2.0 on the front: a budget only the coarse
+    level meets sends it there (set_remesh(2.0)); the lattice's runs are never
+    candidates on the adaptive mesh; when the load falls it comes back up to
+    the finer, less wrong level."""
+    from dataclasses import replace as dc_replace
+    from knit.budget import applicable
+    lattice = candidates()
+    fine = [dc_replace(c, remesh=True, cost=0.5 * c.cost, rms_error_mm=c.rms_error_mm + 1.0)
+            for c in lattice]
+    coarse = [dc_replace(c, remesh=2.0, cost=0.25 * c.cost, rms_error_mm=c.rms_error_mm + 2.0)
+              for c in lattice]
+    fr = Front(candidates=lattice + fine + coarse, reference=front().reference)
+    load = lambda f: 1.0 if f < 300 else 0.5
+    sim = LevelSim({1.0: 0.5, 2.0: 0.25}, true_costs(), load, noise=0.02)
+    assert {c.remesh for c in applicable(fr.candidates, sim)} == {True, 2.0}
+    budget = 0.4 * 0.562 * 100.0            # under every fine run's cost, over the coarse full run's
+    fb = FrameBudget(sim, fr, budget, log=lambda *_: None)
+    for _ in range(300):
+        fb.after_step(sim.step())
+    assert fb.current.remesh == 2.0 and sim.remesh_coarseness == 2.0
+    assert sim.base_ms * sim.true_cost[sim.ratios] * sim.level_cost[2.0] <= budget * 1.03
+    for _ in range(400):                    # half the load: the finer level fits again
+        fb.after_step(sim.step())
+    assert fb.current.remesh is True and sim.remesh_coarseness == 1.0
+    assert fb.controller.switches <= 6 and 2.0 in sim.levels
+    plain = FakeSim(true_costs(), lambda f: 1.0)
+    plain.set_remesh = lambda level: pytest.fail("a lattice simulation is never switched")
+    fb = FrameBudget(plain, fr, budget, log=lambda *_: None)
+    assert fb.current.remesh is False
+
+
 def test_build_ratios_splits_with_a_loose_layer():
     cands = candidates()
     assert build_ratios(cands, (0.35, 0.30, 0.35)) == (0.35, 0.30, 0.35)

@@ -195,3 +195,67 @@ def test_export_remesh_view_mesh_writes_frames(tmp_path):
     assert r.returncode == 0, r.stderr
     assert len(list(out.glob("*.png"))) == 2
     assert "remesh: 3283 -> " in r.stdout
+
+
+# ---------------------------------------------------------------- remeshing levels (issue 7, part 7)
+
+def test_coarseness_divides_the_tension_by_its_square(remeshed):
+    """Coarseness k asks every edge k times longer: the tension tensors (and
+    their clamps, [1/max_edge^2, 1/min_edge^2]) are the level-1 ones over k^2."""
+    import dataclasses
+    sim, _ = remeshed
+    r, V = sim.remesher, sim.vertex_count
+    x, v = sim.model.positions()[:V].astype(np.float64), sim.model.velocities()[:V].astype(np.float64)
+    base = r.params
+    try:
+        R1 = r.tension(sim.mesh, x, v, sim.layers.labels)
+        r.params = dataclasses.replace(base, coarseness=2.0)
+        R2 = r.tension(sim.mesh, x, v, sim.layers.labels)
+    finally:
+        r.params = base
+    for a, b in zip(R1, R2):
+        assert np.allclose(b, a / 4.0, rtol=1e-9, atol=0.0)
+
+
+def test_set_remesh_switches_the_level_online(session):
+    """The frame-budget controller's switch: set_remesh(2.0) remeshes the
+    running garment now at twice the edge length (fewer vertices, the mass
+    kept, the yarn re-embedded without a jump, the renderer on the new mesh),
+    set_remesh(True) goes back to level 1; the lattice is never a level."""
+    sim, yarn, r = session.sim, session.yarn, session.renderer
+    session.advance()
+    V1, m1 = sim.vertex_count, float(sim.builder.arrays().mass.sum())
+    yarn.compute_points(sim.model.x)
+    before = yarn.bonding_points_numpy()
+    assert sim.set_remesh(2.0) is not None and sim.remesh_coarseness == 2.0
+    V2 = sim.vertex_count
+    assert V2 < 0.7 * V1
+    assert abs(float(sim.builder.arrays().mass.sum()) - m1) <= 1e-3 * m1
+    yarn.compute_points(sim.model.x)
+    assert np.linalg.norm(yarn.bonding_points_numpy() - before, axis=1).max() <= 0.5e-3
+    assert r.garment_vertices == sim.vertex_count
+    assert sim.next_remesh == sim.frame + max(sim.scene.remesh.every, 1)
+    assert sim.set_remesh(2.0) is None                    # already there: nothing done
+    for _ in range(3):
+        session.advance()                                 # a scheduled remesh keeps the level
+    assert sim.remesh_coarseness == 2.0 and abs(sim.vertex_count - V2) <= 0.2 * V2
+    x = sim.model.positions()
+    assert np.all(np.isfinite(x)) and sim.guard.recoveries == 0
+    assert sim.set_remesh(True) is not None and sim.remesh_coarseness == 1.0
+    assert sim.vertex_count > 1.3 * V2
+    with pytest.raises(ValueError, match="loop lattice"):
+        sim.set_remesh(False)
+    with pytest.raises(ValueError, match=">= 1"):
+        sim.set_remesh(0.5)
+    print(f"\nlevels: x1 {V1} -> x2 {V2} -> x1 {sim.vertex_count} vertices")
+
+
+def test_a_lattice_simulation_has_no_remeshing_level(ti_cpu):
+    from knit.budget import remesh_level
+    from knit.config import load_scene
+    from knit.sim import KnitSim
+    sim = KnitSim(load_scene(PREVIEW), "walk", ratios=(1.0, 0.0, 0.0))
+    assert sim.remesh_coarseness is None and remesh_level(sim) is False
+    assert sim.set_remesh(False) is None
+    with pytest.raises(ValueError, match="loop lattice"):
+        sim.set_remesh(2.0)

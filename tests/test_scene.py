@@ -38,6 +38,7 @@ def test_partial_scene_takes_defaults():
     ({"colour": "red"}, "colour"),
     ({"gauge": 3}, "gauge"),
     ({"material": {"friction": float("nan")}}, "material.friction"),
+    ({"remesh": {"coarseness": 0.5}}, "remesh.coarseness"),
 ])
 def test_bad_values_name_the_key(data, key):
     with pytest.raises(SceneError) as e:
