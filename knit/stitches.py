@@ -47,16 +47,22 @@ crown: held over two courses.
 Cable (2/2 cross, `<<<<` or `>>>>`): the four loops of the group keep their
 feet in their own wales and their heads go to the crossed positions (the
 loops at positions 0,1 to 2,3 and back), so the course above knits into the
-swapped order. The crossing is a shear of the wale columns over the cable
-course (`cable_shear`): a point at height u above the course's feet moves
-travel * smoothstep(u) wales, the heads of the course below (which reach
-into it) moving with it; while the pairs overlap, the pair that passes in
-front (left cross: the pair travelling left; right cross: travelling right)
-is lifted in front of the fabric and the other pushed behind it.
-KNOWN LIMITATION: two wales of travel within one course of cells that do not
-narrow leaves the travelling legs of a loop too close (about 0.25 d at rest,
-against 0.9 d for every other stitch); a cable that keeps clear needs the
-cross spread over several courses or the cable wales to pull in.
+swapped order. The crossing is a map of each pair's two wale columns over the
+cable course (`cable_shear`), the heads of the course below (which reach into
+it) moving with it: the pair that passes in front (left cross: the pair
+travelling left; right cross: travelling right) is lifted in front of the
+fabric (up to about 1.4 t at the default gauge) and the other pushed a little
+behind it, from the feet on; through the interlocking zone (u < 0.6) each pair
+widens to about 1.5 times its width and travels only 0.2 of the way, the rest
+of the travel is made above the head below (u 0.6 to 0.85), and each loop is
+turned about its wale (its left and right legs shifted up to 0.3 t opposite
+ways) so that its slanted legs clear each other; the crossing loops carry
+three times the template's points so that the yarn follows the map.
+KNOWN LIMITATION: two wales of travel within one course of cells still leaves
+parts of the travelling loops too close (about 0.37 d at rest for cable_left
+and cable_right, up from 0.25 d with a plain smoothstep shear, against 0.9 d
+for every other stitch); a cable that keeps clear needs the cross spread over
+several courses or the cable wales to pull in.
 """
 from __future__ import annotations
 
@@ -172,6 +178,7 @@ class StitchContext(NamedTuple):
     below: int = 1
     travel_above: int = 0
     depth_above: int = 0
+    sub_above: int = 0
 
 
 def stitch_context(chart, course: int, wale: int, n_wales: int, closed: bool = True) -> StitchContext:
@@ -199,7 +206,7 @@ def stitch_context(chart, course: int, wale: int, n_wales: int, closed: bool = T
     travel_up, depth_up = _cable_motion(up) if cell.stitch in (Stitch.KNIT, Stitch.PURL, Stitch.CABLE) \
         else (0, 0)
     return StitchContext(Stitch(cell.stitch), above, held, int(cell.sub), travel, depth, below,
-                         travel_up, depth_up)
+                         travel_up, depth_up, int(up.sub) if travel_up else 0)
 
 
 def _cable_motion(cell):
@@ -274,23 +281,93 @@ def _smooth(u):
     return u * u * (3.0 - 2.0 * u)
 
 
-def cable_shear(pts: np.ndarray, travel: int, depth: int, b0: float, s: LoopShape) -> np.ndarray:
-    """The cable cross as a shear of its wale column over one course: a point
-    at height u = b - b0 above the crossing course's feet moves travel *
-    smoothstep(u) wales sideways, and, while the two pairs overlap, is lifted
-    (depth +1) in front of the fabric or pushed (-1) behind it."""
+def _pchip(x, xs, ys):
+    """Monotone cubic Hermite interpolation through (xs, ys), constant outside."""
+    xs = np.asarray(xs, np.float64); ys = np.asarray(ys, np.float64)
+    h = np.diff(xs); dl = np.diff(ys) / h
+    m = np.zeros_like(ys)
+    for i in range(1, len(xs) - 1):
+        if dl[i - 1] * dl[i] > 0:
+            w1, w2 = 2 * h[i] + h[i - 1], h[i] + 2 * h[i - 1]
+            m[i] = (w1 + w2) / (w1 / dl[i - 1] + w2 / dl[i])
+    x = np.clip(np.asarray(x, np.float64), xs[0], xs[-1])
+    i = np.clip(np.searchsorted(xs, x) - 1, 0, len(h) - 1)
+    t = (x - xs[i]) / h[i]
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * ys[i] + (t3 - 2 * t2 + t) * h[i] * m[i]
+            + (-2 * t3 + 3 * t2) * ys[i + 1] + (t3 - t2) * h[i] * m[i + 1])
+
+
+# The 2/2 cross as profiles over the height u (courses) above the cable course's
+# feet, monotone cubic through the knots (fitted numerically, see `cable_shear`):
+# (knots u, values) for the travel fraction f, the pair's widening k, the twist
+# of each loop about its wale (one leg in front of the other, layer units), and
+# the depth offset of the front and of the back pair (in units of cable_depth).
+_CROSS_TRAVEL = ((0.0, 0.3, 0.6, 0.85, 1.0), (0.0, 0.21, 0.21, 0.863, 1.0))
+_CROSS_WIDEN = ((0.0, 0.3, 0.6, 0.85, 1.0), (1.0, 1.501, 1.553, 1.293, 1.0))
+_CROSS_TWIST = ((0.0, 0.1, 0.5, 0.85, 1.05), (0.0, 0.041, 0.213, 0.304, 0.0))
+_CROSS_EVEN = ((0.5, 0.7, 0.85, 1.0), (0.0, -0.035, -0.035, 0.0))
+_CROSS_FRONT = ((-0.4, 0.0, 0.2, 0.8, 1.05), (0.0, 1.454, 1.600, 1.749, 0.0))
+_CROSS_BACK = ((-0.4, 0.0, 0.2, 0.8, 1.05), (0.0, 0.510, 0.424, 0.424, 0.0))
+_CROSS_DENSIFY = 3        # template points per knit-template segment in a crossing loop
+
+
+def cable_shear(pts, travel, depth, b0, s, sub=0):
+    """The cable cross as a map of a pair's two wale columns over one course.
+
+    A point at height u = b - b0 above the crossing course's feet, at r wales
+    from its pair's centre (loops `sub` 0,1 or 2,3), goes to the pair's centre
+    moved travel * f(u) wales, at k(u) * r from it (the pair widens while the
+    pairs cross: they are at different depths there); the front pair (depth
+    +1) is lifted and the back pair pushed by the `_CROSS_FRONT` / `_CROSS_BACK`
+    offsets, which begin in the legs of the course below (u from -0.4) so that
+    the interlocking of the cable loop with the head below it keeps its depth
+    order, and each loop is turned about its wale (`_CROSS_TWIST`: one leg a
+    little in front of the other) so that its two slanted legs clear each
+    other. At u <= 0 only the depth offset applies; at u >= 1.05 the point has
+    moved travel wales and is back at its depth."""
     out = np.array(pts, np.float64)
+    if travel == 0:
+        return out
     u = out[:, 1] - b0
-    out[:, 0] += travel * _smooth(u)
-    bump = _smooth(u / 0.25) * (1.0 - _smooth((u - 0.75) / 0.25))
-    out[:, 2] += depth * s.cable_depth * bump
+    pair = 0 if travel > 0 else 1
+    r = sub - (2 * pair + 1) + out[:, 0]
+    wave = np.sin(2 * np.pi * r)                 # + left, - right leg of each loop
+    r = r - _pchip(u, *_CROSS_EVEN) * wave
+    out[:, 0] = 2 * pair + 1 + travel * _pchip(u, *_CROSS_TRAVEL) + _pchip(u, *_CROSS_WIDEN) * r - sub
+    lift = _pchip(u, *(_CROSS_FRONT if depth > 0 else _CROSS_BACK))
+    twist = _pchip(u, *_CROSS_TWIST) * (u >= 0)
+    out[:, 2] += depth * s.cable_depth * lift + np.sign(travel) * twist * wave
     return out
+
+
+def _densify(pts, n, tension):
+    """The loop with n-1 more points on its cardinal spline in each segment but
+    the first and the last (which join the neighbouring loops), so that the
+    cross's map bends the yarn between the template's points too."""
+    if n <= 1:
+        return pts
+    P = np.vstack([pts[:1], pts, pts[-1:] + (pts[-1:] - pts[-2:-1])])
+    out = [pts[0]]
+    kk = 0.5 * (1.0 - tension)
+    for i in range(1, len(pts)):
+        p0, p1, p2, p3 = P[i - 1], P[i], P[i + 1], P[min(i + 2, len(P) - 1)]
+        if i == 1 or i == len(pts) - 1:
+            out.append(pts[i]); continue
+        for j in range(1, n):
+            v = j / n
+            v2, v3 = v * v, v * v * v
+            out.append((2 * v3 - 3 * v2 + 1) * p1 + (v3 - 2 * v2 + v) * kk * (p2 - p0)
+                       + (-2 * v3 + 3 * v2) * p2 + (v3 - v2) * kk * (p3 - p1))
+        out.append(pts[i])
+    return np.asarray(out)
 
 
 def cable_template(ctx: StitchContext, s: LoopShape) -> np.ndarray:
     """A knit loop of a 2/2 cross: feet in its own wale, head at the crossed
-    position (`travel` wales over), sheared across its course (`cable_shear`)."""
-    return cable_shear(knit_template(1, ctx.above, ctx.held, s), ctx.travel, ctx.depth, 0.0, s)
+    position (`travel` wales over), mapped across its course (`cable_shear`)."""
+    base = _densify(knit_template(1, ctx.above, ctx.held, s), _CROSS_DENSIFY, s.tension)
+    return cable_shear(base, ctx.travel, ctx.depth, 0.0, s, ctx.sub)
 
 
 def template(ctx: StitchContext, shape: LoopShape | None = None) -> np.ndarray:
@@ -306,6 +383,7 @@ def template(ctx: StitchContext, shape: LoopShape | None = None) -> np.ndarray:
     else:
         out = knit_template(_SIDE[ctx.stitch], ctx.above, ctx.held, s)
     if ctx.travel_above:                  # the head reaches into a crossing course: follow its shear
-        head = out[:, 1] > 1.0
-        out[head] = cable_shear(out[head], ctx.travel_above, ctx.depth_above, 1.0, s)
+        out = _densify(out, _CROSS_DENSIFY, s.tension)
+        head = out[:, 1] > 1.0 + _CROSS_FRONT[0][0]
+        out[head] = cable_shear(out[head], ctx.travel_above, ctx.depth_above, 1.0, s, ctx.sub_above)
     return out

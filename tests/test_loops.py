@@ -238,7 +238,8 @@ COMPOSITIONS.update({"miss (slip stitch)": parse_chart("kmkk\nkkkk"),
 
 CABLE_XFAIL = pytest.mark.xfail(strict=True, reason=(
     "a 2/2 cross moves two wales (14.8 mm) within one course (5.6 mm) of cells that do not "
-    "narrow: the travelling legs come within ~0.25 d. Known limitation (see knit/stitches.py)."))
+    "narrow: the travelling loops come within ~0.37 d (0.393 d left, 0.369 d right). "
+    "Known limitation (see knit/stitches.py)."))
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=CABLE_XFAIL) if n.startswith("cable") else n
