@@ -49,7 +49,7 @@ import numpy as np
 
 REF_STEP_FACTOR = 2             # the reference's substeps over the automatic ones
 INSIDE_MM = 1.0                 # a vertex deeper than this inside the body counts as penetrating
-STAGES = ("physics", "near_rigid", "layers", "guard", "pose", "remesh")
+STAGES = ("physics", "collision", "near_rigid", "layers", "guard", "pose", "remesh")
 VARIANTS = (                    # (name, ratios tight/floating/loose)
     ("hybrid 0.35/0.30/0.35", (0.35, 0.30, 0.35)),
     ("hybrid 0.2/0.6/0.2", (0.2, 0.6, 0.2)),
@@ -527,24 +527,25 @@ def table1(result: dict) -> str:
              f"automatic {ref['automatic_substeps']}). Each ratio on the loop lattice and "
              "remeshed (the adaptive mesh, remeshed every [remesh] every frames: its remesh "
              "column the mean ms a frame, left out of the median ms/frame). "
-             "Rasterising excluded; yarn geometry in its own column.", "",
+             "Physics: the substeps, their collision projection included (fused into the substep kernel); collision: the contact generation once a frame. Rasterising excluded; yarn geometry in its own column.", "",
              "| ratios tight/floating/loose | mesh | vertices | physical particles | substeps | "
-             "ms/frame | physics | near-rigid | remesh | yarn | speedup vs reference | "
+             "ms/frame | physics | collision | near-rigid | remesh | yarn | speedup vs reference | "
              "speedup vs full (auto step) | RMS error mm | RMS after settle mm | max error mm | "
              "penetration % | wrinkle corr |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in result["runs"]:
         if "ms_per_frame" not in r:
             lines.append(f"| {'/'.join(f'{x:g}' for x in r['ratios'])} | "
                          f"{_mesh_label(r)} | failed: {r['error']} |"
-                         + " |" * 14)
+                         + " |" * 15)
             continue
         s = r["stage_ms"]
         vs_full = full["ms_per_frame"] / r["ms_per_frame"] if full else float("nan")
         label = "/".join(f"{x:g}" for x in r["ratios"]) + (" (reference)" if r["name"] == REFERENCE else "")
         mesh = _mesh_label(r)
         lines.append(f"| {label} | {mesh} | {r['vertices']} | {r['particles']} | {r['substeps']} | "
-                     f"{r['ms_per_frame']:.1f} | {s['physics']:.1f} | {s['near_rigid']:.1f} | "
+                     f"{r['ms_per_frame']:.1f} | {s['physics']:.1f} | {s['collision']:.1f} | "
+                     f"{s['near_rigid']:.1f} | "
                      f"{s['remesh']:.1f} | {s['yarn']:.1f} | "
                      f"{r['speedup']:.2f}x | {vs_full:.2f}x | {r['rms_error_mm']:.2f} | "
                      f"{r['after_settle']['rms_error_mm']:.2f} | "

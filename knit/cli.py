@@ -328,7 +328,8 @@ def cmd_export(args, default_out: str) -> int:
     t = session.sim.times.per_frame()
     print(f"wrote {out} ({writer.count} frames, {size[0]}x{size[1]}, {fps:g} fps)")
     print(f"simulation: {t['physics']:.1f} ms/frame physics ({session.sim.substeps} substeps, "
-          f"{session.sim.particle_count} particles), {session.render_ms():.1f} ms/frame render, "
+          f"{session.sim.particle_count} particles), {t['collision']:.1f} ms/frame contacts, "
+          f"{session.render_ms():.1f} ms/frame render, "
           f"{writer.count / wall:.1f} frames/s overall")
     if session.budget is not None:
         print(session.budget.summary())
@@ -537,7 +538,8 @@ def _bench_layers(args, scene, clip, out: Path, arch: str) -> int:
     print(f"hybrid {','.join(f'{x:g}' for x in r['ratios'])} (tight {lay['tight']}, floating "
           f"{lay['floating']}, loose {lay['loose']} vertices; {h['physical_particles']} physical "
           f"particles, {h['substeps']} substeps): {h['ms_per_frame']:.1f} ms/frame = physics "
-          f"{st['physics']:.1f} + near-rigid {st['near_rigid']:.1f} + layers {st['layers']:.1f} "
+          f"{st['physics']:.1f} + collision {st['collision']:.1f} + near-rigid "
+          f"{st['near_rigid']:.1f} + layers {st['layers']:.1f} "
           f"+ pose {st['pose']:.1f}")
     if "remesh" in r:
         m = r["remesh"]

@@ -378,17 +378,21 @@ LOG_EVERY = 30              # frames between the --log-json file's (atomic) rewr
 
 
 class FrameLog:
-    """The `--log-json` record: {"frames": [{"frame", "sim_ms", "render_ms",
-    "fps", "pose", "layers", "rss_mb"}]}; pose is the 15x3 joint angles (rad)
+    """The `--log-json` record: {"frames": [{"frame", "sim_ms", "stages_ms",
+    "render_ms", "fps", "pose", "layers", "rss_mb"}]}; sim_ms is the whole
+    step, stages_ms its split (knit.sim.StageTimes: pose, collision, physics,
+    near_rigid, layers, guard, remesh); pose is the 15x3 joint angles (rad)
     flattened, layers the vertex count per layer (tight, floating, loose) or
     null where the simulation has no layers."""
 
     def __init__(self):
         self.frames: list[dict] = []
 
-    def add(self, frame: int, sim_ms: float, render_ms: float, fps: float, pose, layers):
+    def add(self, frame: int, sim_ms: float, render_ms: float, fps: float, pose, layers,
+            stages=None):
         self.frames.append({
             "frame": int(frame), "sim_ms": round(float(sim_ms), 3),
+            "stages_ms": {k: round(float(v), 3) for k, v in (stages or {}).items()},
             "render_ms": round(float(render_ms), 3), "fps": round(float(fps), 2),
             "pose": [round(float(v), 6) for v in np.asarray(pose).ravel()],
             "layers": None if layers is None else [int(n) for n in layers],
@@ -767,6 +771,7 @@ class LiveDemo:
         self.substeps = int(self.sim.substeps)
         self._pending: set[str] = set()
         self.last_sim_ms = self.last_render_ms = 0.0
+        self.last_stages = {}                       # ms per stage of the last step
 
     # ---- the loop
     def run(self, max_frames=None):
@@ -781,7 +786,7 @@ class LiveDemo:
                 inst = 1.0 / max(dt, 1e-6)
                 self.fps = inst if self.frames <= 1 else 0.9 * self.fps + 0.1 * inst
                 self.log.add(self.frames, sim_ms, render_ms, inst, self.sim.pose,
-                             layer_counts(self.sim))
+                             layer_counts(self.sim), stages=self.last_stages)
                 if self.log_json is not None and self.frames % LOG_EVERY == 0:
                     self.log.write(self.log_json)     # as it goes: a run can be watched
         finally:
@@ -793,11 +798,13 @@ class LiveDemo:
         self.handle_keys()
         self.handle_mouse()
         t = self.sim.times
-        before = t.pose + t.physics
+        before = t.snapshot()
         if not self.paused:
             self.sim.pose_offset[:] = self.drag.update(self.sim.frame_dt)
             self.session.advance()                 # the step, and --budget-ms's controller
-        sim_ms = t.pose + t.physics - before
+        after = t.snapshot()                       # every stage of the step, remeshes too
+        self.last_stages = {k: after[k] - before[k] for k in after}
+        sim_ms = sum(self.last_stages.values())
         t0 = time.perf_counter()
         self.camera.apply(self.r.camera)
         self.painter.draw(self.view, tuple(self.camera.eye))

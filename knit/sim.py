@@ -50,7 +50,9 @@ def smoothstep(x: float) -> float:
 class StageTimes:
     """Wall-clock ms spent per stage, accumulated over frames."""
     pose: float = 0.0
-    physics: float = 0.0          # substeps (tight + loose layers, or everything)
+    physics: float = 0.0          # substeps (tight + loose layers, or everything), their
+                                  # collision projection included (fused in the substep kernel)
+    collision: float = 0.0        # contact generation, once a frame (select_contacts)
     near_rigid: float = 0.0       # guides and the floating layer's solve
     layers: float = 0.0           # dynamic data and re-division
     guard: float = 0.0            # snapshot and health check
@@ -61,8 +63,18 @@ class StageTimes:
     def per_frame(self) -> dict:
         n = max(self.frames, 1)
         return {"pose": self.pose / n, "physics": self.physics / n,
-                "near_rigid": self.near_rigid / n, "layers": self.layers / n,
+                "collision": self.collision / n, "near_rigid": self.near_rigid / n, "layers": self.layers / n,
                 "guard": self.guard / n, "remesh": self.remesh / n}
+
+    STAGES = ("pose", "collision", "physics", "near_rigid", "layers", "guard", "remesh")
+
+    def snapshot(self) -> dict:
+        """ms accumulated so far per stage (a frame's: the difference of two)."""
+        return {k: getattr(self, k) for k in self.STAGES}
+
+    def total(self) -> float:
+        """ms accumulated over every stage so far (a frame's: the difference)."""
+        return sum(self.snapshot().values())
 
     def frame_ms(self) -> float:
         """Average ms of a frame, remeshes included."""
@@ -164,6 +176,7 @@ class KnitSim:
         self.integrator = Integrator()
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
+        self._t_contacts = 0.0    # s of contact generation in this frame's substep_all calls
         self.pose_offset = np.zeros((self.avatar.bone_count, 3))  # rad, added to the clip pose
         self.layers = None
         self.reset()
@@ -418,6 +431,7 @@ class KnitSim:
         hybrid = self.layers is not None and self.layers.active and self.frame > settle
         g = self.guard
         t_phys = t_rigid = t_guard = 0.0
+        self._t_contacts = 0.0                       # s, select_contacts (substep_all)
         rolled_back = False
         t1 = time.perf_counter()
         g.save()
@@ -463,7 +477,8 @@ class KnitSim:
             self.layers.set_labels(self.layers.labels)        # references: the settled shape
         t5 = time.perf_counter()
         self.times.pose += (t1 - t0) * 1e3
-        self.times.physics += t_phys * 1e3
+        self.times.physics += (t_phys - self._t_contacts) * 1e3
+        self.times.collision += self._t_contacts * 1e3
         self.times.near_rigid += t_rigid * 1e3
         self.times.guard += t_guard * 1e3
         self.times.layers += (t5 - t4) * 1e3
@@ -480,9 +495,12 @@ class KnitSim:
         if m.a_source != (self.gravity, mat.damping):
             self.integrator.refresh_accelerations(m, self.gravity, mat.damping)
         decay = math.exp(-mat.air_damping * self.dt)
+        t0 = time.perf_counter()
         select_contacts(m.x, m.v, m.particle_count, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb,
                         p.move_r, p.move_t, p.bound, p.n, sim.collision_margin, self.frame_dt,
                         self.plane0, self.plane1, self.plane_v)
+        ti.sync()
+        self._t_contacts += time.perf_counter() - t0
         if hybrid is None:
             hybrid = self.layers is not None and self.layers.active
         if hybrid:

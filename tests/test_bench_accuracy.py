@@ -45,7 +45,8 @@ def test_schema(quick):
         assert RUN_KEYS <= set(r), RUN_KEYS - set(r)
         assert isinstance(r["remesh"], bool)
         assert len(r["ratios"]) == 3 and abs(sum(r["ratios"]) - 1) < 1e-6
-        assert {"physics", "near_rigid", "layers", "guard", "pose", "yarn"} <= set(r["stage_ms"])
+        assert {"physics", "collision", "near_rigid", "layers", "guard", "pose", "yarn"} <= set(r["stage_ms"])
+        assert "ms_per_frame" not in r or r["stage_ms"]["collision"] > 0    # contacts every frame
     ratios = {(tuple(r["ratios"]), r["remesh"]) for r in d["runs"]}
     for want in ((0.35, 0.30, 0.35), (0.2, 0.6, 0.2), (0.1, 0.8, 0.1), (0.5, 0.0, 0.5),
                  (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):

@@ -144,7 +144,10 @@ def test_dragging_the_arm_poses_the_mannequin(display, tmp_path):
     assert proc.returncode == 0, err
     frames = json.loads(log.read_text())["frames"]
     assert 30 <= len(frames) < 2000                           # ended by Esc, not by the limit
-    assert set(frames[0]) >= {"frame", "sim_ms", "render_ms", "fps", "pose", "layers"}
+    assert set(frames[0]) >= {"frame", "sim_ms", "stages_ms", "render_ms", "fps", "pose", "layers"}
+    for f in frames:                                          # the split adds up to the step
+        assert sum(f["stages_ms"].values()) == pytest.approx(f["sim_ms"], abs=0.01)
+    assert np.median([f["stages_ms"]["physics"] for f in frames[5:]]) > 0
     z = np.array([f["pose"] for f in frames]).reshape(len(frames), 15, 3)[:, Bone.UPPERARM_L, 2]
     assert z.max() > 0.5                                      # lifted: the clip keeps z at 0
     k = int(z.argmax())
