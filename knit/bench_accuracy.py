@@ -74,12 +74,14 @@ class Plan:
     yarn_repeats: int             # yarn-geometry updates per timed batch
     peer_rounds: int              # core/peer rounds (light run_core)
     quick: bool
+    coarse_variants: tuple = COARSE_VARIANTS   # the variants also remeshed at COARSE
 
 
 def make_plan(scene, clip, quick: bool) -> Plan:
     if quick:
         return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
-                    scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True)
+                    scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True,
+                    coarse_variants=("full, automatic step",))     # within 90 s
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
                 scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
@@ -248,7 +250,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     from knit.yarn import time_update
     builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
                   unit="sim", disable=_quiet())
-    builds.total += len(VARIANTS) + len(COARSE_VARIANTS)
+    builds.total += len(VARIANTS) + len(plan.coarse_variants)
     sims = []
     with shared_build():
         for name, ratios in VARIANTS:
@@ -262,7 +264,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
         coarse = dataclasses.replace(scene, remesh=dataclasses.replace(
             scene.remesh, coarseness=COARSE * scene.remesh.coarseness))
         for name, ratios in VARIANTS:                     # ... and remeshed coarser
-            if name in COARSE_VARIANTS:
+            if name in plan.coarse_variants:
                 sims.append((f"{name}{REMESHED} x{COARSE:g}", ratios,
                              KnitSim(coarse, clip, ratios=ratios, remesh=True)))
                 builds.update()
@@ -463,7 +465,7 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
             scene.layers, calibration_frames=scene.simulation.settle_frames + 10))
     if quick:                           # a remesh within the few timed frames
         scene = dataclasses.replace(scene, remesh=dataclasses.replace(
-            scene.remesh, every=min(scene.remesh.every, max(plan.clip_frames // 3, 1))))
+            scene.remesh, every=min(scene.remesh.every, max(plan.clip_frames // 2, 1))))
     t_start = time.perf_counter()
     reference, runs, live = run_variants(scene, clip, plan)
     ok = [r for r in runs if "ms_per_frame" in r]

@@ -237,6 +237,8 @@ def init_taichi(arch: str):
         raise UsageError("--arch: cuda is not available on this machine (no NVIDIA device)")
     with _quiet_stdout():
         import taichi as ti
+        from knit.taichi_setup import short_debug_info
+        short_debug_info()
         if arch == "auto":
             chosen = ti.cuda if _has_cuda() else ti.cpu
         else:

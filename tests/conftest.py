@@ -15,6 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 def ti_cpu():
     """Taichi on the CPU in f32, initialised once per test session."""
     import taichi as ti
+    from knit.taichi_setup import short_debug_info
+    short_debug_info()                      # as the command line does (knit.cli.init_taichi)
     ti.init(arch=ti.cpu, default_fp=ti.f32, offline_cache=True)
     return ti
 

@@ -61,9 +61,10 @@ def test_schema(quick):
     assert d["peers"][0]["particles"] > 0 and d["core"]["ns_per_particle_substep"] > 0
     # the coarser remeshing level (the controller's other level): fewer vertices
     by = {(tuple(r["ratios"]), r.get("remesh_coarseness")): r for r in d["runs"] if r["remesh"]}
-    for want in ((0.35, 0.30, 0.35), (1.0, 0.0, 0.0)):
-        fine, coarse = by[(want, 1.0)], by[(want, 2.0)]
-        if "ms_per_frame" in fine and "ms_per_frame" in coarse:
+    assert ((1.0, 0.0, 0.0), 2.0) in by                   # --quick: full physics only
+    for (want, level), coarse in by.items():
+        fine = by[(want, 1.0)]
+        if level == 2.0 and "ms_per_frame" in fine and "ms_per_frame" in coarse:
             assert coarse["vertices"] < fine["vertices"]
 
 

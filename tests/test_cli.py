@@ -330,3 +330,18 @@ def test_a_screenshot_or_log_may_replace_an_existing_file(tmp_path):
         check_file_output(tmp_path)
     with pytest.raises(OutputError, match="does not exist"):
         check_file_output(tmp_path / "missing" / "shot.png")
+
+
+def test_a_kernel_error_still_names_its_file_and_line(ti_cpu):
+    """knit.taichi_setup.short_debug_info keeps the location of a compile error."""
+    import taichi as ti
+    from knit.taichi_setup import short_debug_info
+    assert short_debug_info()
+
+    @ti.kernel
+    def broken() -> ti.i32:
+        return undefined_name_here      # noqa: F821
+
+    with pytest.raises(Exception) as e:
+        broken()
+    assert "test_cli.py" in str(e.value) and "broken" in str(e.value)
