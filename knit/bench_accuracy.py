@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 REF_STEP_FACTOR = 2             # the reference's substeps over the automatic ones
+QUICK_SETTLE = 14               # --quick: settle frames at most (the preview's are 20)
 INSIDE_MM = 1.0                 # a vertex deeper than this inside the body counts as penetrating
 STAGES = ("physics", "collision", "near_rigid", "layers", "guard", "pose", "remesh")
 VARIANTS = (                    # (name, ratios tight/floating/loose)
@@ -75,13 +76,14 @@ class Plan:
     peer_rounds: int              # core/peer rounds (light run_core)
     quick: bool
     coarse_variants: tuple = COARSE_VARIANTS   # the variants also remeshed at COARSE
+    render_frames: int = 10       # pictures timed by time_render
 
 
 def make_plan(scene, clip, quick: bool) -> Plan:
     if quick:
         return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
                     scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True,
-                    coarse_variants=("full, automatic step",))     # within 90 s
+                    coarse_variants=("full, automatic step",), render_frames=3)  # within 90 s
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
                 scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
@@ -169,13 +171,37 @@ def lattice_points(sim) -> tuple[np.ndarray, np.ndarray]:
     return embedded_positions(sim.mesh, x[:V], emb), embedded_positions(sim.mesh, x[V:2 * V], emb)
 
 
+_SDF_FIELDS = {}                  # (points, P) -> Taichi fields of body_distance
+
+
+def body_distance(sim, points: np.ndarray) -> np.ndarray:
+    """(N,) m, the signed distance of points (N,3) m to the body proxy in the
+    simulation's current pose (Avatar.sdf's union of round cones, in the
+    Taichi kernel: numpy's took 0.9 ms per round cone for the preview's 3,257
+    points, 8 s of the quick suite). The fields are shared by every
+    simulation of one lattice, so the kernel compiles once."""
+    from ti_kernels.body_sdf import eval_sdf, proxy_fields, upload_proxy
+    import taichi as ti
+    a, b, ra, rb = sim.avatar.proxy_world(sim.pose, sim.root)
+    key = (len(points), len(ra))
+    if key not in _SDF_FIELDS:
+        _SDF_FIELDS[key] = (ti.Vector.field(3, ti.f32, shape=len(points)),
+                            ti.field(ti.f32, shape=len(points)),
+                            ti.Vector.field(3, ti.f32, shape=len(points)), proxy_fields(len(ra)))
+    pts, out_d, out_n, prox = _SDF_FIELDS[key]
+    n_caps = upload_proxy(prox, a, b, ra, rb)
+    pts.from_numpy(np.asarray(points, np.float32))
+    eval_sdf(pts, len(points), *prox, n_caps, out_d, out_n)
+    return out_d.to_numpy().astype(np.float64)
+
+
 def frame_state(sim, offset, nbr) -> dict:
     """Material points (inner particles, (V,3) m, V the lattice's), detail
     complexity (V,) m and the share of vertices more than INSIDE_MM inside
     the body, of this frame."""
     from knit.layers import detail_complexity
     inner, outer = lattice_points(sim)
-    d, _ = sim.avatar.sdf(inner, sim.pose, sim.root)
+    d = body_distance(sim, inner)
     return {"x": inner, "detail": detail_complexity(inner, outer - inner, offset, nbr),
             "inside": float(np.mean(d < -INSIDE_MM * 1e-3))}
 
@@ -329,7 +355,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
                         repeats=plan.yarn_repeats)       # yarn geometry on the final state
         yarn = y if name == REFERENCE else yarn
         stage["yarn"] = float(y["ms_per_frame"])
-        stage["render"] = None                 # rasterising excluded
+        stage["render"] = None                 # rasterising: measured once, after (time_render)
         t_frames = np.asarray(times[name]) - rows[:, STAGES.index("remesh")] * 1e-3   # s, without remeshes
         records.append(_record(name, sim, ratios, t_frames, stage, acc[name], sim.substeps))
         records[-1]["after_settle"] = acc_clip[name].result()   # the clip frames alone
@@ -457,15 +483,25 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
 
 # ---------------------------------------------------------------- the whole suite
 
+def quick_scene(scene, plan: Plan):
+    """The scene as --quick runs it (within 90 s on 2 cores): a shorter
+    settle, the calibration over the settle + 10 frames (not a whole clip),
+    and a remesh within the few timed frames."""
+    r = dataclasses.replace
+    scene = r(scene, simulation=r(scene.simulation, settle_frames=min(
+        scene.simulation.settle_frames, QUICK_SETTLE)))
+    if not scene.layers.calibration_frames:
+        scene = r(scene, layers=r(scene.layers,
+                                  calibration_frames=scene.simulation.settle_frames + 10))
+    return r(scene, remesh=r(scene.remesh, every=min(scene.remesh.every,
+                                                     max(plan.clip_frames // 2, 1))))
+
+
 def run(scene, clip, *, quick: bool, arch: str) -> dict:
     from knit.bench import machine
     plan = make_plan(scene, clip, quick)
-    if quick and not scene.layers.calibration_frames:       # settle + 10 frames, not a whole clip
-        scene = dataclasses.replace(scene, layers=dataclasses.replace(
-            scene.layers, calibration_frames=scene.simulation.settle_frames + 10))
-    if quick:                           # a remesh within the few timed frames
-        scene = dataclasses.replace(scene, remesh=dataclasses.replace(
-            scene.remesh, every=min(scene.remesh.every, max(plan.clip_frames // 2, 1))))
+    if quick:
+        scene = quick_scene(scene, plan)
     t_start = time.perf_counter()
     reference, runs, live = run_variants(scene, clip, plan)
     ok = [r for r in runs if "ms_per_frame" in r]
@@ -490,7 +526,10 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
                          "course_spacing": scene.gauge.course_spacing,
                          "ms_per_frame": r["ms_per_frame"]})
     peers, core = run_core_light(live["full_auto"], plan, arch)
+    render = time_render(live["full_auto"], scene, plan.render_frames)
     del live
+    for r in ok:
+        r["stage_ms"]["render"] = render["ms_per_frame"]      # the same picture for every run
     scaling = run_scaling(scene, clip, plan, base)
     return {"machine": dict(machine(), arch=arch), "suite": "accuracy", "quick": quick,
             "scene": scene.name, "clip": clip_name(clip, scene),
@@ -506,7 +545,42 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
                        "stage_ms remesh the mean over the timed frames"),
             "reference": reference, "runs": runs, "pareto": [ok[i]["name"] for i in front],
             "scaling": scaling, "scaling_fit": scaling_fits(scaling),
-            "peers": peers, "core": core, "wall_s": time.perf_counter() - t_start}
+            "peers": peers, "core": core, "render": render,
+            "wall_s": time.perf_counter() - t_start}
+
+
+def time_render(sim, scene, frames: int) -> dict:
+    """The render stage: rasterising and reading back one picture (GGUI,
+    headless) of the default view (body, garment surface and yarn at the
+    default level of detail) at the scene's size, of a simulation on the loop
+    lattice in its current state, the geometry uploaded once and drawn
+    `frames` times (ms per frame, the median; the first draw, which builds
+    the pipeline, left out).
+    Measured once: what is drawn does not depend on the layer ratios, and the
+    yarn geometry that feeds it is its own stage (stage_ms.yarn)."""
+    from knit.session import Session
+    size = (int(scene.render.width), int(scene.render.height))
+    s = Session(scene, None, size=size, show_window=False, view="both", sim=sim)
+    try:
+        r = s.renderer
+        cam = r.camera.curr_position
+        r.update(s.sim.body_vertices(), s.sim.model.x,
+                 camera_pos=(float(cam[0]), float(cam[1]), float(cam[2])))
+        times = []
+        for i in range(max(1, frames) + 1):
+            t0 = time.perf_counter()
+            r.draw()
+            img = r.capture()
+            if i:
+                times.append(time.perf_counter() - t0)
+        drawn = float(np.mean(np.abs(img.astype(np.float64) / 255.0
+                                     - np.array(scene.render.background)).sum(axis=2) > 0.1))
+        tri = int(s.yarn.triangle_count)
+    finally:
+        s.close()
+    return {"ms_per_frame": float(np.median(times) * 1e3), "frames": len(times),
+            "size": list(size), "view": "both", "yarn_triangles": tri,
+            "drawn_share": drawn}
 
 
 def write_outputs(result: dict, out: Path) -> list:
@@ -529,7 +603,11 @@ def table1(result: dict) -> str:
              f"automatic {ref['automatic_substeps']}). Each ratio on the loop lattice and "
              "remeshed (the adaptive mesh, remeshed every [remesh] every frames: its remesh "
              "column the mean ms a frame, left out of the median ms/frame). "
-             "Physics: the substeps, their collision projection included (fused into the substep kernel); collision: the contact generation once a frame. Rasterising excluded; yarn geometry in its own column.", "",
+             "Physics: the substeps, their collision projection included (fused into the substep kernel); collision: the contact generation once a frame. Rasterising excluded from ms/frame; yarn geometry in its own column.", "",
+             *([f"Render (rasterising and read-back of the default view, "
+                f"{'x'.join(str(v) for v in result['render']['size'])}, measured once: the same "
+                f"picture for every run): {result['render']['ms_per_frame']:.1f} ms a frame.", ""]
+               if result.get("render") else []),
              "| ratios tight/floating/loose | mesh | vertices | physical particles | substeps | "
              "ms/frame | physics | collision | near-rigid | remesh | yarn | speedup vs reference | "
              "speedup vs full (auto step) | RMS error mm | RMS after settle mm | max error mm | "

@@ -646,17 +646,16 @@ class FrameBudget:
 
 def measure_quick_front(arch: str) -> Front:
     """The lockstep runs of `bench --suite accuracy --quick` (the preview
-    garment, settle + 15 frames; no scaling or peers): about a minute."""
+    garment, settle + 15 frames; no scaling, peers or render): about a minute."""
     from knit import bench_accuracy as ba
     from knit.config import load_scene
     from knit.motion import load_clip
     root = Path(__file__).resolve().parent.parent
     scene = load_scene(str(root / "assets" / "scenes" / "preview.toml"))
     clip = load_clip(scene.motion)
-    if not scene.layers.calibration_frames:     # as bench_accuracy.run does for --quick
-        scene = dataclasses.replace(scene, layers=dataclasses.replace(
-            scene.layers, calibration_frames=scene.simulation.settle_frames + 10))
-    reference, runs, live = ba.run_variants(scene, clip, ba.make_plan(scene, clip, True))
+    plan = ba.make_plan(scene, clip, True)
+    scene = ba.quick_scene(scene, plan)             # as bench_accuracy.run does for --quick
+    reference, runs, live = ba.run_variants(scene, clip, plan)
     del live
     return front_from_bench({"reference": reference, "runs": runs, "scene": scene.name,
                              "clip": ba.clip_name(clip, scene), "quick": True,

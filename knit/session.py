@@ -31,8 +31,11 @@ class Session:
 
     def __init__(self, scene: Scene, clip, *, size, show_window: bool, substeps=None,
                  view: str = "both", chart=None, yarn_budget: int = DEFAULT_YARN_BUDGET,
-                 remesh: bool = False):
-        self.sim = KnitSim(scene, clip, substeps=substeps, remesh=remesh)
+                 remesh: bool = False, sim: KnitSim | None = None):
+        """`sim`: draw this simulation (built elsewhere, e.g. by a benchmark)
+        instead of building one from scene, clip, substeps and remesh."""
+        self.sim = sim if sim is not None else KnitSim(scene, clip, substeps=substeps,
+                                                       remesh=remesh)
         self.scene, self.yarn_budget = scene, yarn_budget
         self.vertex_capacity = self.sim.model.capacity_particles // 2   # the garment's slots
         # `mesh`: the simulation mesh's edges, drawn by knit.demo_ui.ViewPainter

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from knit.bench_accuracy import loglog_slope, pareto_front, pearson
@@ -59,6 +60,13 @@ def test_schema(quick):
         elif "ms_per_frame" in r:
             assert r["vertices"] == lattice and r["stage_ms"]["remesh"] == 0
     assert d["peers"][0]["particles"] > 0 and d["core"]["ns_per_particle_substep"] > 0
+    # the render stage: one picture of the default view, the same for every run
+    rd = d["render"]
+    assert rd["ms_per_frame"] > 0 and rd["frames"] >= 3 and rd["yarn_triangles"] > 0
+    assert 0.05 < rd["drawn_share"] < 0.95                  # something drawn, not all of it
+    for r in d["runs"]:
+        if "ms_per_frame" in r:
+            assert r["stage_ms"]["render"] == rd["ms_per_frame"]
     # the coarser remeshing level (the controller's other level): fewer vertices
     by = {(tuple(r["ratios"]), r.get("remesh_coarseness")): r for r in d["runs"] if r["remesh"]}
     assert ((1.0, 0.0, 0.0), 2.0) in by                   # --quick: full physics only
@@ -158,3 +166,21 @@ def test_output_folder_error_exits_2(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "main.py"), "bench", "--suite", "accuracy",
                         "--quick", "--out", str(blocker)], capture_output=True, text=True, env=env)
     assert r.returncode == 2 and "not a folder" in r.stderr
+
+
+def test_body_distance_is_the_avatars_signed_distance(ti_cpu):
+    """The penetration measure's distances (the Taichi kernel) against the
+    avatar's numpy union of round cones, points near and inside the body."""
+    from knit.bench_accuracy import body_distance
+    from knit.config import load_scene
+    from knit.sim import KnitSim
+    sim = KnitSim(load_scene(ROOT / "assets" / "scenes" / "preview.toml"), "walk",
+                  ratios=(1.0, 0.0, 0.0))
+    for _ in range(4):
+        sim.step()
+    rng = np.random.default_rng(1)
+    pts = sim.model.positions()[:sim.vertex_count] + rng.normal(0, 0.02, (sim.vertex_count, 3))
+    want, _ = sim.avatar.sdf(pts, sim.pose, sim.root)
+    got = body_distance(sim, pts)
+    assert (want < 0).mean() > 0.1                          # some points inside
+    assert np.abs(got - want).max() < 1e-6
