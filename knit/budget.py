@@ -279,6 +279,19 @@ def applicable(candidates, sim) -> list:
                     for c in candidates if c.remesh is False]
 
 
+def wants_adaptive_mesh(front: Front, sim, budget_ms: float) -> bool:
+    """Whether a simulation on the loop lattice should move onto the adaptive
+    mesh before the controller starts: the pick among every candidate of the
+    front (the lattice's and the remeshed ones, at the prior scale of
+    prior_scale_ms) is a remeshed run."""
+    if remesh_level(sim) is not False or not any(c.remesh is not False
+                                                  for c in front.candidates):
+        return False
+    s = prior_scale_ms(front, sim)
+    best, _ = pick(front.candidates, lambda c: s * c.cost, budget_ms)
+    return best.remesh is not False
+
+
 def build_ratios(candidates, default) -> tuple:
     """Ratios to build the simulation with: ones that split into layers (so the
     calibration is there for any later division) with a loose layer when any

@@ -118,8 +118,23 @@ class Session:
 
     def start_budget(self, front, budget_ms: float, log=print):
         """--budget-ms: the frame-budget controller picks the layer proportions
-        from `front` (knit.budget) now and adapts them in `advance`."""
-        from knit.budget import FrameBudget
+        and remeshing level from `front` (knit.budget) now and adapts them in
+        `advance`. A simulation still on the loop lattice at rest moves onto
+        the adaptive mesh first where the front's pick for the budget is a
+        remeshed run (knit.budget.wants_adaptive_mesh); the mesh is chosen
+        once, here."""
+        from knit.budget import FrameBudget, wants_adaptive_mesh
+        if self.sim.mesh is None and self.sim.frame == 0 and wants_adaptive_mesh(
+                front, self.sim, budget_ms):
+            try:
+                self.sim.start_remesh()
+            except ValueError as e:            # beyond the lattice's fields: stay on it
+                log(f"budget {budget_ms:g} ms/frame: the front's pick is remeshed, but {e}; "
+                    f"staying on the loop lattice")
+            else:
+                log(f"budget {budget_ms:g} ms/frame: the front's pick is remeshed; "
+                    f"simulating on the adaptive mesh")
+                self._remeshed(self.sim, self.sim.lattice_rest_x)
         self.budget = FrameBudget(self.sim, front, budget_ms, log=log)
 
     def stop_budget(self, why: str):

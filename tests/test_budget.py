@@ -450,3 +450,34 @@ def test_export_with_a_budget_picks_and_records_its_choice(tmp_path):
     measured = float(lines[-1].split("measured ")[1].split(" ms")[0])
     assert 0 < measured < 100000
     assert out.exists()
+
+
+def test_a_budget_on_the_lattice_starts_on_the_adaptive_mesh_when_its_pick_is_remeshed(tmp_path):
+    """Without --remesh: where the front's least-error run within the budget is
+    a remeshed one, the export moves onto the adaptive mesh before its first
+    frame and the controller then chooses among the remeshed runs (levels 1
+    and x2 here); where it is the lattice's, it stays (the test above)."""
+    from dataclasses import replace as dc_replace
+    lattice = candidates()
+    fine = [dc_replace(c, name=c.name + ", remeshed", remesh=True, rms_error_mm=c.rms_error_mm - 0.5)
+            for c in lattice]
+    coarse = [dc_replace(c, name=c.name + ", remeshed x2", remesh=2.0, cost=0.5 * c.cost,
+                         rms_error_mm=c.rms_error_mm + 0.5) for c in lattice]
+    f = tmp_path / "front.json"
+    f.write_text(json.dumps(Front(candidates=lattice + fine + coarse,
+                                  reference=front().reference).to_json()))
+    scene = tmp_path / "small.toml"
+    scene.write_text(SMALL_SCENE)
+    env = dict(os.environ, KNITSIM_PROGRESS="0", KNITSIM_CACHE=str(tmp_path / "cache"),
+               TI_SKIP_VERSION_CHECK="ON")
+    env.pop("DISPLAY", None)
+    r = subprocess.run([sys.executable, str(ROOT / "main.py"), "export", "--scene", str(scene),
+                        "--arch", "cpu", "--frames", "10", "--size", "96x64",
+                        "--out", str(tmp_path / "clip.gif"), "--budget-ms", "100000",
+                        "--front", str(f)], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout + r.stderr
+    assert "the front's pick is remeshed; simulating on the adaptive mesh" in out, out
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("budget 100000 ms/frame")]
+    assert "ratios 0.50/0.00/0.50, remesh on" in lines[-1], r.stdout     # the least error
+    assert any(ln.startswith("remesh: ") for ln in r.stdout.splitlines())  # it ran remeshed
