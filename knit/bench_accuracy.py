@@ -50,7 +50,6 @@ import numpy as np
 REF_STEP_FACTOR = 2             # the reference's substeps over the automatic ones
 QUICK_SETTLE = 14               # --quick: settle frames at most (the preview's are 20)
 INSIDE_MM = 1.0                 # a vertex deeper than this inside the body counts as penetrating
-STAGES = ("physics", "collision", "near_rigid", "layers", "guard", "pose", "remesh")
 VARIANTS = (                    # (name, ratios tight/floating/loose)
     ("hybrid 0.35/0.30/0.35", (0.35, 0.30, 0.35)),
     ("hybrid 0.2/0.6/0.2", (0.2, 0.6, 0.2)),
@@ -274,6 +273,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     from knit.guard import SimulationError
     from knit.sim import KnitSim, StageTimes
     from knit.yarn import time_update
+    STAGES = StageTimes.STAGES                     # the columns of _stage_totals
     builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
                   unit="sim", disable=_quiet())
     builds.total += len(VARIANTS) + len(plan.coarse_variants)
@@ -377,8 +377,8 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
 
 
 def _stage_totals(times) -> np.ndarray:
-    """The accumulated ms of each of STAGES, so a frame's share is a difference."""
-    return np.array([getattr(times, k) for k in STAGES], np.float64)
+    """The accumulated ms of each of StageTimes.STAGES, so a frame's share is a difference."""
+    return np.array(list(times.snapshot().values()), np.float64)
 
 
 def yarn_geometry(sim, scene):

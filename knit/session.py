@@ -124,8 +124,7 @@ class Session:
         remeshed run (knit.budget.wants_adaptive_mesh); the mesh is chosen
         once, here."""
         from knit.budget import FrameBudget, wants_adaptive_mesh
-        if self.sim.mesh is None and self.sim.frame == 0 and wants_adaptive_mesh(
-                front, self.sim, budget_ms):
+        if self.sim.frame == 0 and wants_adaptive_mesh(front, self.sim, budget_ms):
             try:
                 self.sim.start_remesh()
             except ValueError as e:            # beyond the lattice's fields: stay on it

@@ -60,21 +60,15 @@ class StageTimes:
     remeshes: int = 0
     frames: int = 0
 
-    def per_frame(self) -> dict:
-        n = max(self.frames, 1)
-        return {"pose": self.pose / n, "physics": self.physics / n,
-                "collision": self.collision / n, "near_rigid": self.near_rigid / n, "layers": self.layers / n,
-                "guard": self.guard / n, "remesh": self.remesh / n}
-
     STAGES = ("pose", "collision", "physics", "near_rigid", "layers", "guard", "remesh")
 
     def snapshot(self) -> dict:
         """ms accumulated so far per stage (a frame's: the difference of two)."""
         return {k: getattr(self, k) for k in self.STAGES}
 
-    def total(self) -> float:
-        """ms accumulated over every stage so far (a frame's: the difference)."""
-        return sum(self.snapshot().values())
+    def per_frame(self) -> dict:
+        n = max(self.frames, 1)
+        return {k: v / n for k, v in self.snapshot().items()}
 
     def frame_ms(self) -> float:
         """Average ms of a frame, remeshes included."""
@@ -176,7 +170,6 @@ class KnitSim:
         self.integrator = Integrator()
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
-        self._t_contacts = 0.0    # s of contact generation in this frame's substep_all calls
         self.pose_offset = np.zeros((self.avatar.bone_count, 3))  # rad, added to the clip pose
         self.layers = None
         self.reset()
@@ -430,15 +423,14 @@ class KnitSim:
         settle = self.scene.simulation.settle_frames
         hybrid = self.layers is not None and self.layers.active and self.frame > settle
         g = self.guard
-        t_phys = t_rigid = t_guard = 0.0
-        self._t_contacts = 0.0                       # s, select_contacts (substep_all)
+        t_phys = t_rigid = t_guard = t_contacts = 0.0
         rolled_back = False
         t1 = time.perf_counter()
         g.save()
         t_guard += time.perf_counter() - t1
         while True:
             ta = time.perf_counter()
-            self.substep_all(hybrid)
+            t_contacts += self.substep_all(hybrid)
             ti.sync()
             tb = time.perf_counter()
             if hybrid:
@@ -477,8 +469,8 @@ class KnitSim:
             self.layers.set_labels(self.layers.labels)        # references: the settled shape
         t5 = time.perf_counter()
         self.times.pose += (t1 - t0) * 1e3
-        self.times.physics += (t_phys - self._t_contacts) * 1e3
-        self.times.collision += self._t_contacts * 1e3
+        self.times.physics += (t_phys - t_contacts) * 1e3
+        self.times.collision += t_contacts * 1e3
         self.times.near_rigid += t_rigid * 1e3
         self.times.guard += t_guard * 1e3
         self.times.layers += (t5 - t4) * 1e3
@@ -489,8 +481,9 @@ class KnitSim:
         self.substeps = int(substeps)
         self.dt = self.frame_dt / self.substeps
 
-    def substep_all(self, hybrid: bool | None = None):
-        """All substeps of one frame, UNROLL per launch."""
+    def substep_all(self, hybrid: bool | None = None) -> float:
+        """All substeps of one frame, UNROLL per launch; returns the seconds of
+        its contact generation (the `collision` stage)."""
         m, p, mat, sim = self.model, self.proxy, self.scene.material, self.scene.simulation
         if m.a_source != (self.gravity, mat.damping):
             self.integrator.refresh_accelerations(m, self.gravity, mat.damping)
@@ -500,12 +493,12 @@ class KnitSim:
                         p.move_r, p.move_t, p.bound, p.n, sim.collision_margin, self.frame_dt,
                         self.plane0, self.plane1, self.plane_v)
         ti.sync()
-        self._t_contacts += time.perf_counter() - t0
+        t_contacts = time.perf_counter() - t0
         if hybrid is None:
             hybrid = self.layers is not None and self.layers.active
         if hybrid:
             self._hybrid_substeps(decay)
-            return
+            return t_contacts
         s = 0
         while s < self.substeps:
             steps = UNROLL if self.substeps - s >= UNROLL else 1
@@ -515,6 +508,7 @@ class KnitSim:
                              mat.friction, s, 1.0 / self.substeps, steps,
                              m.x, m.v, m.a, m.v_pred)
             s += steps
+        return t_contacts
 
     def _hybrid_substeps(self, decay: float):
         """The physical layers' substeps; the floating layer slides to its guides."""
