@@ -51,26 +51,32 @@ swapped order. The crossing is a map of each pair's two wale columns over the
 cable course (`cable_shear`), the heads of the course below (which reach into
 it) moving with it: the pair that passes in front (left cross: the pair
 travelling left; right cross: travelling right) is lifted in front of the
-fabric (up to about 1.4 t at the default gauge) and the other pushed a little
-behind it, from the feet on; through the interlocking zone (u < 0.6) each pair
-widens to about 1.5 times its width and travels only 0.2 of the way, the rest
-of the travel is made above the head below (u 0.6 to 0.85), and each loop is
-turned about its wale (its left and right legs shifted up to 0.3 t opposite
-ways) so that its slanted legs clear each other; the crossing loops carry
-three times the template's points so that the yarn follows the map.
-KNOWN LIMITATION: two wales of travel within one course of cells still leaves
-parts of the travelling loops too close (about 0.37 d at rest for cable_left
-and cable_right, up from 0.25 d with a plain smoothstep shear, against 0.9 d
-for every other stitch); a cable that keeps clear needs the cross spread over
-several courses or the cable wales to pull in.
+fabric and the other pushed a little behind it; each pair widens while the
+pairs cross, and each loop is turned about its wale; the crossing loops carry
+three times the template's points so that the yarn follows the map. Two
+wales of travel within one course of cells leaves the map's yarns 0.25-0.4 d
+apart, so every point of the cross's loops then gets an offset fitted for
+clearance (`cross_offsets`, scripts/fit_cable.py): at rest the cross keeps
+0.93 d, like every other stitch, for crosses on purl or knit ground, every
+2nd to 6th course, left and right by turns, side by side. LIMITATION: a loop that is
+crossed and crossed again in the very next course (no plain course between
+two crosses of the same columns) has a context the fit has not seen; it
+keeps the map alone, and its yarns come closer than 0.9 d.
 """
 from __future__ import annotations
 
 import enum
+import functools
+import json
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+
+# Per-point offsets of the cable cross's loops, fitted for yarn clearance by
+# scripts/fit_cable.py (see `cross_offsets`).
+CROSS_FIT = Path(__file__).resolve().parent.parent / "assets" / "stitches" / "cable_cross.json"
 
 
 class Stitch(enum.IntEnum):
@@ -370,9 +376,34 @@ def cable_template(ctx: StitchContext, s: LoopShape) -> np.ndarray:
     return cable_shear(base, ctx.travel, ctx.depth, 0.0, s, ctx.sub)
 
 
-def template(ctx: StitchContext, shape: LoopShape | None = None) -> np.ndarray:
+@functools.lru_cache(maxsize=1)
+def cross_offsets() -> dict:
+    """The fitted offsets of the 2/2 cross: StitchContext -> (K, 3) in cell
+    units (a, b, g), added to `template`'s points of that context.
+
+    The map (`cable_shear`) moves two wales within one course, and alone it
+    leaves the travelling loops 0.25-0.4 d apart. scripts/fit_cable.py moves
+    every point of the cross's loops (the four cable loops and the four heads
+    of the course below, which reach into the cable course) to minimise the
+    overlap of yarn samples closer than 1.0 d, plus a small pull to the map
+    and a smoothness term along each loop, jointly over crosses on purl and
+    knit ground, every 2nd to 6th course, left and right by turns and side
+    by side (a periodic flat swatch at the default gauge). Applied in cell units at any
+    gauge; a context the fit has not seen (a cross whose loop is also held,
+    or crossed again in the very next course) keeps the map alone."""
+    data = json.loads(CROSS_FIT.read_text())
+    out = {}
+    for entry in data["offsets"]:
+        c = dict(entry["context"])
+        ctx = StitchContext(Stitch(c.pop("stitch")), **{k: int(v) for k, v in c.items()})
+        out[ctx] = np.asarray(entry["points"], np.float64)
+    return out
+
+
+def template(ctx: StitchContext, shape: LoopShape | None = None, fitted: bool = True) -> np.ndarray:
     """Bonding points (K,3) of one loop in cell coordinates (a, b, g), in
-    yarn order; the next loop of the course starts at a = 1 with its foot."""
+    yarn order; the next loop of the course starts at a = 1 with its foot.
+    fitted=False leaves out the cross's fitted offsets (`cross_offsets`)."""
     s = shape or LoopShape()
     if ctx.stitch == Stitch.MISS:
         return miss_template(ctx.below, s)
@@ -386,4 +417,8 @@ def template(ctx: StitchContext, shape: LoopShape | None = None) -> np.ndarray:
         out = _densify(out, _CROSS_DENSIFY, s.tension)
         head = out[:, 1] > 1.0 + _CROSS_FRONT[0][0]
         out[head] = cable_shear(out[head], ctx.travel_above, ctx.depth_above, 1.0, s, ctx.sub_above)
+    if fitted and (ctx.travel or ctx.travel_above):
+        off = cross_offsets().get(ctx)
+        if off is not None and off.shape == out.shape:
+            out = out + off
     return out
