@@ -58,10 +58,10 @@ wales of travel within one course of cells leaves the map's yarns 0.25-0.4 d
 apart, so every point of the cross's loops then gets an offset fitted for
 clearance (`cross_offsets`, scripts/fit_cable.py): at rest the cross keeps
 0.93 d, like every other stitch, for crosses on purl or knit ground, every
-2nd to 6th course, left and right by turns, side by side. LIMITATION: a loop that is
-crossed and crossed again in the very next course (no plain course between
-two crosses of the same columns) has a context the fit has not seen; it
-keeps the map alone, and its yarns come closer than 0.9 d.
+2nd to 6th course, left and right by turns, side by side. LIMITATION: a
+loop that is crossed and crossed again in the very next course (no plain
+course between two crosses of the same columns) has a context the fit has
+not seen; it keeps the map alone, and its yarns come closer than 0.9 d.
 """
 from __future__ import annotations
 
@@ -376,6 +376,11 @@ def cable_template(ctx: StitchContext, s: LoopShape) -> np.ndarray:
     return cable_shear(base, ctx.travel, ctx.depth, 0.0, s, ctx.sub)
 
 
+def in_cross(ctx: StitchContext) -> bool:
+    """A loop of a 2/2 cross: a cable loop, or a head reaching into a cable course."""
+    return bool(ctx.travel or ctx.travel_above)
+
+
 @functools.lru_cache(maxsize=1)
 def cross_offsets() -> dict:
     """The fitted offsets of the 2/2 cross: StitchContext -> (K, 3) in cell
@@ -388,9 +393,9 @@ def cross_offsets() -> dict:
     overlap of yarn samples closer than 1.0 d, plus a small pull to the map
     and a smoothness term along each loop, jointly over crosses on purl and
     knit ground, every 2nd to 6th course, left and right by turns and side
-    by side (a periodic flat swatch at the default gauge). Applied in cell units at any
-    gauge; a context the fit has not seen (a cross whose loop is also held,
-    or crossed again in the very next course) keeps the map alone."""
+    by side (a periodic flat swatch at the default gauge). Applied in cell
+    units at any gauge; a context the fit has not seen (a cross whose loop is
+    also held, or crossed again in the very next course) keeps the map alone."""
     data = json.loads(CROSS_FIT.read_text())
     out = {}
     for entry in data["offsets"]:
@@ -417,7 +422,7 @@ def template(ctx: StitchContext, shape: LoopShape | None = None, fitted: bool = 
         out = _densify(out, _CROSS_DENSIFY, s.tension)
         head = out[:, 1] > 1.0 + _CROSS_FRONT[0][0]
         out[head] = cable_shear(out[head], ctx.travel_above, ctx.depth_above, 1.0, s, ctx.sub_above)
-    if fitted and (ctx.travel or ctx.travel_above):
+    if fitted and in_cross(ctx):
         off = cross_offsets().get(ctx)
         if off is not None and off.shape == out.shape:
             out = out + off

@@ -400,10 +400,11 @@ def padded_layout(pl: LoopPlacement):
 # ---------------------------------------------------------------- numpy splines
 
 def cardinal_segments(P: np.ndarray, closed: bool, samples: int, tension: float) -> np.ndarray:
-    """Samples (n_seg * samples + 1, 3) of the cardinal spline through P (n,3),
-    u = 0, 1/S, ... on each segment, ending on the last point (closed: back
-    on the first). Same formula and end rule as the tube kernel: a closed
-    yarn wraps round, an open one repeats its end points."""
+    """Samples (n_seg * samples + 1, k) of the cardinal spline through P (n,k)
+    (k = 3 for points), u = 0, 1/S, ... on each segment, ending on the last
+    point (closed: back on the first). Same formula and end rule as the tube
+    kernel: a closed yarn wraps round, an open one repeats its end points.
+    Linear in P (scripts/fit_cable.py samples the identity)."""
     P = np.asarray(P, np.float64)
     n = len(P)
     if closed:
@@ -419,7 +420,7 @@ def cardinal_segments(P: np.ndarray, closed: bool, samples: int, tension: float)
     out = ((2 * u3 - 3 * u2 + 1) * p1[:, None] + (u3 - 2 * u2 + u) * k * (p2 - p0)[:, None]
            + (-2 * u3 + 3 * u2) * p2[:, None] + (u3 - u2) * k * (p3 - p1)[:, None])
     last = P[:1] if closed else P[-1:]
-    return np.vstack([out.reshape(-1, 3), last])
+    return np.vstack([out.reshape(-1, P.shape[1]), last])
 
 
 def centrelines(bp: np.ndarray, pl: LoopPlacement, samples: int, tension: float):

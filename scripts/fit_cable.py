@@ -19,7 +19,7 @@ with the cable loops' heads (template b >= 1.05, in the course above) pinned
 to the map, at the crossed wales, so that the course above catches plain heads.
 
 by L-BFGS, with the close pairs re-found each round. The yarn samples are the
-cardinal spline (knit.yarn.cardinal_segments' formula, 6 samples a segment)
+cardinal spline (knit.yarn.cardinal_segments, 6 samples a segment)
 through the bonding points of a periodic flat swatch at the default gauge
 (a -> (wale + a) w, b -> (course + b) c, g -> g t), so they are linear in the
 offsets and the gradient is exact. The charts fitted together: left and right
@@ -52,8 +52,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from knit.chart import parse_chart                                    # noqa: E402
 from knit.config import Gauge                                          # noqa: E402
 from knit.loops import band_courses, place_loops, swatch               # noqa: E402
+from knit.yarn import cardinal_segments                                # noqa: E402
 import knit.stitches                                                   # noqa: E402
-from knit.stitches import CROSS_FIT, LoopShape, Stitch, stitch_context, template  # noqa: E402
+from knit.stitches import CROSS_FIT, LoopShape, Stitch, in_cross, stitch_context, template  # noqa: E402
 
 knit.stitches.cross_offsets = dict     # fit from the map alone, not from a previous fit
 
@@ -80,11 +81,7 @@ CHARTS.update({f"side by side {pair}": parse_chart("\n".join(["kkkkkkkkkk"] * 3 
                for pair in ("<<<<>>>>", ">>>><<<<", "<<<<<<<<", ">>>>>>>>")})
 
 
-def cable_family(ctx) -> bool:
-    return ctx.stitch == Stitch.CABLE or ctx.travel_above != 0
-
-
-class Swatch:
+class FlatSwatch:
     """A chart on a periodic flat swatch: yarn samples = S @ bonding points + shift."""
 
     def __init__(self, chart, shape, table):
@@ -108,28 +105,30 @@ class Swatch:
         self._sampling()
 
     def _sampling(self):
-        pl, kk = self.pl, 0.5 * (1.0 - self.pl.shape.tension)
-        u = np.arange(SAMPLES) / SAMPLES
-        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
-        coef = np.stack([-kk * h10, h00 - kk * h11, h01 + kk * h10, kk * h11], axis=1)
-        rows, cols, vals, wrap, yarn_of = [], [], [], [], []
-        r = 0
+        """S and shift from cardinal_segments, which is linear: each closed
+        course as an open spline through its points extended by one point
+        before (the last, a period back) and two after (the first two, a
+        period on), whose segments 1..n are the periodic yarn; sampled on the
+        identity plus a column of the period shifts."""
+        pl, blocks, yarn_of = self.pl, [], []
         for y in range(pl.yarn_count):
             a, b = int(pl.yarn_start[y]), int(pl.yarn_start[y + 1])
             n = b - a
-            for i in range(n):
-                for s in range(SAMPLES):
-                    for q, off in enumerate((-1, 0, 1, 2)):
-                        m = i + off
-                        rows.append(r), cols.append(a + m % n), vals.append(coef[s, q])
-                        wrap.append(((m >= n) - (m < 0)) * coef[s, q])
-                    yarn_of.append(y)
-                    r += 1
-        self.S = sp.csr_matrix((vals, (rows, cols)), shape=(r, len(self.base)))
-        shift = np.zeros(r)
-        np.add.at(shift, rows, wrap)
+            ext = np.zeros((n + 3, n + 1))
+            ext[np.arange(n + 3), np.r_[n - 1, np.arange(n), 0, 1]] = 1.0
+            ext[:, n] = np.r_[-1.0, np.zeros(n), 1.0, 1.0]
+            c = cardinal_segments(ext, False, SAMPLES, pl.shape.tension)[SAMPLES:(n + 1) * SAMPLES]
+            blocks.append((a, n, c))
+            yarn_of += [y] * len(c)
+        r = sum(len(c) for _, _, c in blocks)
+        self.S = sp.lil_matrix((r, len(self.base)))
         self.shift = np.zeros((r, 3))
-        self.shift[:, 0] = shift * self.period          # a closed course wraps round the period
+        row = 0
+        for a, n, c in blocks:
+            self.S[row:row + len(c), a:a + n] = c[:, :n]
+            self.shift[row:row + len(c), 0] = c[:, n] * self.period   # a course wraps round
+            row += len(c)
+        self.S = self.S.tocsr()
         self.yarn_of = np.asarray(yarn_of)
         self.ystart = np.searchsorted(self.yarn_of, np.arange(pl.yarn_count + 1))
 
@@ -177,7 +176,7 @@ def fit(rounds: int, iterations: int = 120):
         for course in range(chart.height):
             for wale in range(2 * chart.width):
                 ctx = stitch_context(chart, course, wale, 2 * chart.width, True)
-                if cable_family(ctx):
+                if in_cross(ctx):
                     family.add(ctx)
     family = sorted(family, key=repr)
     table, n = {}, 0
@@ -185,7 +184,7 @@ def fit(rounds: int, iterations: int = 120):
         k = len(template(ctx, shape, fitted=False))
         table[ctx] = (n, k)
         n += k
-    swatches = {name: Swatch(chart, shape, table) for name, chart in CHARTS.items()}
+    swatches = {name: FlatSwatch(chart, shape, table) for name, chart in CHARTS.items()}
     base = np.concatenate([template(ctx, shape, fitted=False) for ctx in family])
     g_base = base[:, 2]
     # a cable loop's head (b >= 1.05, in the course above, where the map is

@@ -24,7 +24,7 @@ from knit.config import Gauge
 from knit.loops import (band_courses, barycentric_weights, layer_point, place_loops, swatch,
                         trilinear_point, trilinear_weights)
 from knit import stitches
-from knit.stitches import LoopShape, Stitch, cross_offsets, stitch_context, template
+from knit.stitches import LoopShape, Stitch, cross_offsets, in_cross, stitch_context, template
 from knit.yarn import LEVELS, YarnGeometry, cardinal_segments, centrelines
 from ti_kernels.tubes import double_reflection
 
@@ -237,13 +237,18 @@ COMPOSITIONS.update({"miss (slip stitch)": parse_chart("kmkk\nkkkk"),
                      "stacked miss": parse_chart("km\nkm\nkk")})
 
 
+def tube_clearance(chart):
+    """(placement, min_clearance m) of a chart at rest on a tube holding whole repeats."""
+    n_w = 48 if 48 % chart.width == 0 else 12 * chart.width
+    pl, _, pts, _, ystart = rest_points(tube(n_w, 2 * chart.height + 4), chart)
+    return pl, min_clearance(pts, ystart)
+
+
 @pytest.mark.parametrize("name", list(COMPOSITIONS))
 def test_yarns_keep_clear_of_each_other_at_rest(name):
     chart = COMPOSITIONS[name]
-    n_w = 48 if 48 % chart.width == 0 else 12 * chart.width
-    pl, bp, pts, _, ystart = rest_points(tube(n_w, 2 * chart.height + 4), chart)
+    pl, m = tube_clearance(chart)
     assert set(np.unique(pl.loop_stitch)) >= {int(c.stitch) for r in chart.rows for c in r}
-    m = min_clearance(pts, ystart)
     assert m >= 0.9 * D, f"{name}: yarns come within {m / D:.3f} d"
 
 
@@ -262,10 +267,7 @@ CROSS_VARIANTS = {
 
 @pytest.mark.parametrize("name", list(CROSS_VARIANTS))
 def test_cable_variants_keep_clear_at_rest(name):
-    chart = parse_chart(CROSS_VARIANTS[name])
-    n_w = 48 if 48 % chart.width == 0 else 12 * chart.width
-    pl, bp, pts, _, ystart = rest_points(tube(n_w, 2 * chart.height + 4), chart)
-    m = min_clearance(pts, ystart)
+    _, m = tube_clearance(parse_chart(CROSS_VARIANTS[name]))
     assert m >= 0.9 * D, f"{name}: yarns come within {m / D:.3f} d"
 
 
@@ -280,7 +282,7 @@ def test_cable_offsets_are_fitted_for_every_cross_context(monkeypatch):
         for course in range(chart.height):
             for wale in range(chart.width):
                 ctx = stitch_context(chart, course, wale, 48)
-                if ctx.travel or ctx.travel_above:
+                if in_cross(ctx):
                     assert ctx in offsets, ctx
                     assert offsets[ctx].shape == template(ctx, fitted=False).shape
                     crossing.add(ctx)
