@@ -293,9 +293,9 @@ class GarmentRemesher:
                                            c.locked.copy()) for c in self.reference])
         # 0.85: a locked edge then keeps F <= 1 even where the chart stretches it a little
         self.start, self.start_map = split_long_seams(self.uniform, 0.85 * params.min_edge)
-        # kg, the lattice's particle-mass floor (knit.cuboid.lumped_mass: half the median)
-        from knit.cuboid import vertex_areas
-        self.mass_floor = 0.5 * float(np.median(0.5 * areal_density
+        # kg, the lattice's particle-mass floor (knit.cuboid.lumped_mass: MASS_FLOOR x the median)
+        from knit.cuboid import MASS_FLOOR, vertex_areas
+        self.mass_floor = MASS_FLOOR * float(np.median(0.5 * areal_density
                                                  * vertex_areas(garment.vertices, garment.faces)))
 
     def lattice_rates(self, scene) -> tuple[float, float]:
@@ -829,7 +829,7 @@ def build_adaptive_cuboid(remesher: "GarmentRemesher", g: Garment, mesh: Adaptiv
     k (L_kind / L)^2 A_e / (w c), A_e the rest area beside the edge (doubled
     on a boundary); straight volumetric springs by the vertex's area.
     Masses from GarmentRemesher.masses, half per layer, floored as the
-    lattice's are (knit.cuboid.lumped_mass) at half the lattice's median
+    lattice's are (knit.cuboid.lumped_mass) at MASS_FLOOR x the lattice's median
     particle mass, the total kept: a locked seam's crowded vertices would
     otherwise set the stability bound. Returns the builder."""
     from knit.cuboid import _stiffness

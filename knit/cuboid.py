@@ -82,6 +82,15 @@ def course_tangents(V: np.ndarray, rings: list) -> tuple[np.ndarray, np.ndarray]
     return tangent, ring_of
 
 
+# The particle-mass floor, a fraction of the median (lumped_mass). Measured on
+# the default sweater: 0.5 -> 255 substeps, 0.7 -> 219 (-14 %; 0.8 -> 215), 3.9 %
+# of the particles at the floor; the same 24 walk frames at the same step
+# differ by 0.13 mm RMS (max 2.2 mm) between 0.5 and 0.7, the preview's 40 by
+# 0.32 mm (max 3.4), against 0.88 mm RMS for full physics at the automatic
+# step against the reference at twice the substeps.
+MASS_FLOOR = 0.7
+
+
 def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """A third of the area of every incident triangle, (V,) m^2."""
     a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
@@ -91,13 +100,15 @@ def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return out
 
 
-def lumped_mass(area: np.ndarray, areal_density: float, floor: float = 0.5) -> np.ndarray:
+def lumped_mass(area: np.ndarray, areal_density: float, floor: float | None = None) -> np.ndarray:
     """Per-particle mass, kg, each layer carrying half of its vertex's area.
 
-    A few crowded vertices (at grafts and decreases) own almost no area; their
-    tiny mass would set the stability bound for the whole garment. Masses are
-    floored at `floor` x the median and the total scaled back, so the garment
-    weighs exactly areal_density x area."""
+    A few crowded vertices (at grafts, decreases and the yoke's folds) own
+    little area; their small mass would set the stability bound for the whole
+    garment. Masses are floored at `floor` (default MASS_FLOOR) x the median
+    and the total scaled back, so the garment weighs exactly areal_density x
+    area."""
+    floor = MASS_FLOOR if floor is None else floor
     m = 0.5 * areal_density * area
     total = m.sum()
     m = np.maximum(m, floor * np.median(m))

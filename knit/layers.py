@@ -184,7 +184,7 @@ def counts(labels: np.ndarray) -> dict:
 
 # ---- the calibration cache
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2      # 2: particle masses floored at 0.7 x the median (knit.cuboid.MASS_FLOOR)
 
 
 def cache_dir() -> Path:

@@ -10,7 +10,7 @@ the largest stable step is found by bisection:
     kind (knit.cuboid.build_cuboid, default material) in which two cells are
     narrowed to width h, as a remesher refines a strip. Lumped masses are
     raw (area x density / 2, no floor) so the map shows the physics; the
-    garment floors masses at half the median (knit.cuboid.lumped_mass),
+    garment floors masses at 0.7 x the median (knit.cuboid.MASS_FLOOR),
     which caps how far its step can fall.
 
 Each result sits next to the Gershgorin bound (a lower bound for any mesh)

@@ -4,7 +4,7 @@ import pytest
 
 from knit.avatar import Avatar
 from knit.config import Scene
-from knit.cuboid import course_tangents, mesh_topology
+from knit.cuboid import MASS_FLOOR, course_tangents, lumped_mass, mesh_topology, vertex_areas
 from knit.garment import (Piece, build_garment, eval_cross_section, fit_cross_section,
                           loft, offset_curve, offset_for_girth, polygon_perimeter)
 from knit.particles import SpringType
@@ -89,3 +89,21 @@ def test_garment_starts_outside_the_body_facing_out(built):
     d, n = avatar.sdf(g.vertices)
     assert d.min() > 0.0
     assert np.mean(np.einsum("ij,ij->i", g.normals, n) > 0) > 0.97
+
+
+def test_lumped_masses_keep_the_garments_weight_above_the_floor(built):
+    """Both layers together weigh areal density x area (the floor's mass is
+    taken back from every particle in proportion); no particle is lighter than
+    MASS_FLOOR x the raw median (after that rescale), and every particle above
+    the floor keeps its share of the area."""
+    scene, _, g = built
+    rho = scene.material.areal_density
+    area = vertex_areas(g.vertices, g.faces)
+    raw = 0.5 * rho * area
+    m = lumped_mass(area, rho)
+    assert 2.0 * m.sum() == pytest.approx(rho * area.sum(), rel=1e-12)
+    floored = raw < MASS_FLOOR * np.median(raw)
+    scale = m[~floored] / raw[~floored]
+    assert np.ptp(scale) < 1e-12 and 0.9 < scale[0] <= 1.0
+    assert np.allclose(m[floored], MASS_FLOOR * np.median(raw) * scale[0], rtol=1e-12)
+    assert 0.0 < floored.mean() < 0.1          # a few crowded vertices, not the garment

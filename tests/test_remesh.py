@@ -518,4 +518,4 @@ def test_adaptive_springs_store_the_lattice_energy_of_a_homogeneous_strain(sweat
     n, n0 = substeps_for(1 / 30, dt), substeps_for(1 / 30, dt0)
     print(f"substeps adaptive {n} vs lattice {n0}; particles {len(ada.x)} vs {len(lat.x)}, "
           f"springs {len(ada.spring_ij)} vs {len(lat.spring_ij)}")
-    assert 0 < n <= n0 and len(ada.x) < 0.3 * len(lat.x)        # measured 244 vs 255
+    assert 0 < n <= n0 and len(ada.x) < 0.3 * len(lat.x)        # measured 211 vs 219
