@@ -13,6 +13,8 @@ One frame of a hybrid `KnitSim` (DESIGN.md "One frame"):
 Fields, allocated once for the model's capacity (never re-created):
   order     (N,) i32      physical particle ids (ascending), then floating ones
   floating  (N,) i32      1 for a floating particle (the substep kernel's flag)
+  active_ids (N,) i32     physical ids and the floating ids tied to them by a spring
+                          (ascending; the first n_active): the substeps' list
   x_start   (N,) vec3 m   floating particles at the frame start
   x_goal    (N,) vec3 m   their guides at the frame end
   x_tmp     (N,) vec3 m   Jacobi scratch
@@ -73,6 +75,8 @@ class HybridLayers:
         n, e = m.capacity_particles, m.capacity_entries
         self.order = ti.field(ti.i32, shape=n)
         self.floating = ti.field(ti.i32, shape=n)
+        self.active_ids = ti.field(ti.i32, shape=n)     # (N,) i32, see _set_order
+        self.n_active = 0
         self.x_start = ti.Vector.field(3, ti.f32, shape=n)
         self.x_goal = ti.Vector.field(3, ti.f32, shape=n)
         self.x_tmp = ti.Vector.field(3, ti.f32, shape=n)
@@ -176,6 +180,18 @@ class HybridLayers:
         self.loose.from_numpy(flag)
         self.n_loose = int(flag.sum())
         self.n_phys, self.n_float = len(phys), len(flo)
+        # the substeps' particles: the physical ones and the floating ones a
+        # spring ties to them (ascending ids), ti_kernels.garment_step.hybrid_substeps
+        ij = self.sim.model.host.spring_ij
+        is_flo = lab_p == L.FLOATING
+        cut = is_flo[ij[:, 0]] != is_flo[ij[:, 1]]
+        edge = np.zeros(len(lab_p), bool)
+        edge[ij[cut].ravel()] = True
+        act = np.flatnonzero(~is_flo | edge).astype(np.int32)
+        ids = np.zeros(self.active_ids.shape[0], np.int32)
+        ids[:len(act)] = act
+        self.active_ids.from_numpy(ids)
+        self.n_active = len(act)
         self.labels = labels.astype(np.int8)
         self.version += 1
         assert len(lab_p) == 2 * V

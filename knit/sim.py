@@ -39,6 +39,18 @@ UNROLL = 4   # substeps per kernel launch
 # refined fold or a split seam can ask for a little more than the lattice.
 REMESH_HEADROOM = 1.3
 RECENT_FRAMES = 15       # frames whose median ms sets the remesh interval
+# The hybrid substeps (ti_kernels.garment_step.hybrid_substeps) loop over the
+# active list (the physical particles and the floating ones tied to them) when
+# it holds under LIST_SHARE of the particles or under SERIAL_BELOW particles,
+# else over every particle by the floating flag; a list under SERIAL_BELOW runs
+# on the calling thread. Measured (physics ms a frame, 2 shared cores, against
+# the flag loop): the sweater at 0/1/0 with 866 active of 45,076 particles
+# 0.65 as a list, 0.47 serial; remeshed (592 of 8,984) 0.97 and 0.52; the
+# preview at 0.1/0.8/0.1 (2,742 of 6,566) 1.01 and 0.86, at 0.2/0.6/0.2
+# (4,154) 1.06 and 0.95; the sweater at 0.1/0.8/0.1 (13,644 of 45,076) 1.09
+# and 1.33, at the default 0.35/0.30/0.35 (37,746) 1.11 and 1.51.
+LIST_SHARE = 0.1
+SERIAL_BELOW = 3000
 
 
 def smoothstep(x: float) -> float:
@@ -515,16 +527,20 @@ class KnitSim:
         m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
         h.begin_frame()
         sc = h.sc if h.sc is not None else self._no_pairs()
+        use_list = h.n_active < max(LIST_SHARE * m.particle_count, SERIAL_BELOW)
+        n = h.n_active if use_list else m.particle_count
+        serial = use_list and n < SERIAL_BELOW
         s = 0
         while s < self.substeps:
             steps = UNROLL if self.substeps - s >= UNROLL else 1
             hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
-                            h.floating, m.particle_count, h.x_start, h.x_goal,
+                            h.floating, n, h.x_start, h.x_goal,
                             self.gravity, mat.damping, self.dt, decay,
                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,
                             mat.friction, s, 1.0 / self.substeps, steps,
                             h.self_colliding, sc.pair_count, sc.pair_other, h.sc_thickness,
                             self.scene.layers.self_collision_stiffness,
+                            h.active_ids, use_list, serial,
                             m.x, m.v, m.a, m.v_pred)
             s += steps
 

@@ -168,6 +168,52 @@ def test_hybrid_without_floating_layer_equals_full_physics_exactly(tmp_path, coa
     assert float(line[3]) > 1e-3                          # and the garment moved
 
 
+LIST_SCRIPT = """
+import sys
+import numpy as np, taichi as ti
+ti.init(arch=ti.cpu, fast_math=False, offline_cache=True)
+import knit.sim as ks
+from knit.config import load_scene
+scene = load_scene(sys.argv[1])
+ways = {"flag": (0.0, 0), "list": (1.01, 0), "serial": (1.01, 10 ** 9)}
+sims = {w: ks.KnitSim(scene, ratios=(0.2, 0.6, 0.2)) for w in ways}
+for _ in range(28):          # the settle frames, then 8 hybrid ones
+    for w, sim in sims.items():
+        ks.LIST_SHARE, ks.SERIAL_BELOW = ways[w]
+        sim.step()
+h, a = sims["flag"].layers, sims["flag"].model.positions()
+print("COUNTS", sims["flag"].particle_count, h.n_phys, h.n_active, int(h.self_colliding))
+for w in ("list", "serial"):
+    s = sims[w]
+    print("SAME", w, int(np.array_equal(a, s.model.positions())),
+          int(np.array_equal(sims["flag"].model.velocities(), s.model.velocities())))
+print("MOVED", float(np.abs(a - sims["flag"].rest_x).max()))
+"""
+
+
+def test_hybrid_substeps_over_the_active_list_equal_the_flag_loop_exactly(tmp_path, coarse_scene):
+    """The hybrid substeps visit either every particle (by the floating flag)
+    or only the physical particles and the floating ones a spring ties to
+    them, in parallel or on one thread: with a floating layer, a loose layer
+    and its self-collision, all three give the same positions and velocities
+    bit for bit (fast-math off, as above), though the list leaves most
+    floating particles out."""
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", PYTHONPATH=str(ROOT),
+               KNITSIM_CACHE=str(tmp_path), KNITSIM_PROGRESS="0")
+    r = subprocess.run([sys.executable, "-c", LIST_SCRIPT, str(coarse_scene)], capture_output=True,
+                       text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = {ln.split()[0]: ln.split()[1:] for ln in r.stdout.splitlines() if ln[:4] in ("COUN", "MOVE")}
+    n, phys, active, sc = (int(v) for v in out["COUNTS"])
+    assert sc == 1 and 0 < phys < active < 0.8 * n       # a boundary ring, most floating left out
+    same = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("SAME")]
+    assert [s[1:] for s in same] == [["list", "1", "1"], ["serial", "1", "1"]]
+    assert float(out["MOVED"][0]) > 1e-3
+
+
 def test_calibration_is_cached_by_scene_and_motion(ti_cpu, tmp_path, monkeypatch):
     monkeypatch.setenv("KNITSIM_CACHE", str(tmp_path))
     sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=6)

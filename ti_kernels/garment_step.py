@@ -46,20 +46,36 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                     steps: ti.template(), self_collide: ti.template(),
                     pair_count: ti.template(), pair_other: ti.template(),
                     sc_thickness: ti.f32, sc_k: ti.f32,
+                    active: ti.template(), use_list: ti.template(), serial: ti.template(),
                     # outputs: x, v, a, v_pred (in place)
                     x: ti.template(), v: ti.template(), a: ti.template(), v_pred: ti.template()):
     """`garment_substeps` for the physical layers only: particles with
     floating[i] == 0 (tight and loose) as there; the floating ones slide from
     x_start to their guide x_goal over the frame, a moving boundary (their
     velocity the slide's, for the dashpots), and get no forces: the near-rigid
-    solve places them after the substeps (ti_kernels.near_rigid). A flag, not
-    an index list: looping over `order[k]` measured 20-25 % slower per
-    particle than the plain loop, even with the identity order.
+    solve places them after the substeps (ti_kernels.near_rigid).
+
+    Which particles the loops visit (static `use_list`): False, all n, by the
+    flag; True, the n ids in `active` (the physical particles and the floating
+    ones a spring ties to them, knit.hybrid.HybridLayers._set_order): the other
+    floating particles would slide for nobody, since the near-rigid solve
+    starts every floating particle at its guide, so the list gives bit for bit
+    what a list of every particle gives (tests/test_layers.py). Against the
+    flag loop it differs by rounding only (the two compile to a different
+    instruction order: 2e-6 m after a frame). Looping over ids costs more per
+    particle than the plain loop, so the list pays only where few particles
+    are physical; `serial` (static) runs the loops on the calling thread, for
+    lists so short that waking the worker threads costs more (knit.sim's
+    LIST_SHARE and SERIAL_BELOW say when).
     With `self_collide` (static), particles with self-collision pairs this
     frame (the loose layer's) add the pairs' repulsion (ti_kernels.self_collision)."""
     for u in ti.static(range(steps)):
         alpha = (s0 + u + 1) * inv_total
-        for i in range(n):
+        ti.loop_config(serialize=serial)
+        for k in range(n):
+            i = k
+            if ti.static(use_list):
+                i = active[k]
             if floating[i] == 0:
                 drift(i, x, v, a, inv_mass, dt, v_pred)
                 if inv_mass[i] > 0.0:
@@ -67,7 +83,11 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                                      friction)
             else:       # v = v_pred = the slide's velocity, set by predict_guides
                 x[i] = x_start[i] + alpha * (x_goal[i] - x_start[i])
-        for i in range(n):
+        ti.loop_config(serialize=serial)
+        for k in range(n):
+            i = k
+            if ti.static(use_list):
+                i = active[k]
             if floating[i] == 0:
                 acc = particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
                                             adj_rest, adj_k, gravity, damping)
