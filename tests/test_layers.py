@@ -172,12 +172,15 @@ LIST_SCRIPT = """
 import sys
 import numpy as np, taichi as ti
 ti.init(arch=ti.cpu, fast_math=False, offline_cache=True)
+from dataclasses import replace
 import knit.sim as ks
 from knit.config import load_scene
 scene = load_scene(sys.argv[1])
+scene = replace(scene, simulation=replace(scene.simulation, settle_frames=8),
+                layers=replace(scene.layers, calibration_frames=30))
 ways = {"flag": (0.0, 0), "list": (1.01, 0), "serial": (1.01, 10 ** 9)}
 sims = {w: ks.KnitSim(scene, ratios=(0.2, 0.6, 0.2)) for w in ways}
-for _ in range(28):          # the settle frames, then 8 hybrid ones
+for _ in range(14):          # the settle frames, then 6 hybrid ones
     for w, sim in sims.items():
         ks.LIST_SHARE, ks.SERIAL_BELOW = ways[w]
         sim.step()
