@@ -229,6 +229,14 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Taichi's compiled-kernel cache (~/.cache/taichi). Its default 100 MB fills up
+# (a bench, the tests and the demo use different kernels, ~2,000 files) and
+# its LRU cleaning then evicts the demo's kernels: a later start compiles them
+# again mid-run, a 2-6 s stall at the layers' takeover and at the first loose
+# vertex, against about 1 s when they load from the cache.
+OFFLINE_CACHE_BYTES = 1 << 30
+
+
 def init_taichi(arch: str):
     """ti.init on the requested device; auto never picks the software Vulkan
     device for compute (it is slower than the CPU here). Taichi's own banner is
@@ -244,7 +252,7 @@ def init_taichi(arch: str):
         else:
             chosen = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[arch]
         ti.init(arch=chosen, default_fp=ti.f32, offline_cache=True, log_level=ti.WARN,
-                random_seed=0)
+                random_seed=0, offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan") and actual != chosen:
         raise UsageError(f"--arch: {arch} is not available on this machine")
