@@ -12,7 +12,9 @@ One frame of a hybrid `KnitSim` (DESIGN.md "One frame"):
 
 Fields, allocated once for the model's capacity (never re-created):
   order     (N,) i32      physical particle ids (ascending), then floating ones
-  floating  (N,) i32      1 for a floating particle (the substep kernel's flag)
+  floating  (N,) i32      the substep kernel's flag: 0 physical, 1 floating and tied
+                          by a spring to a physical particle (it slides to its guide
+                          in the substeps), 2 the other floating ones (left alone)
   active_ids (N,) i32     physical ids and the floating ids tied to them by a spring
                           (ascending; the first n_active): the substeps' list
   x_start   (N,) vec3 m   floating particles at the frame start
@@ -172,14 +174,6 @@ class HybridLayers:
         order[:len(phys)] = phys
         order[len(phys):len(phys) + len(flo)] = flo
         self.order.from_numpy(order)
-        flag = np.zeros(self.floating.shape[0], np.int32)
-        flag[flo] = 1
-        self.floating.from_numpy(flag)
-        flag[:] = 0
-        flag[np.flatnonzero(lab_p == L.LOOSE)] = 1
-        self.loose.from_numpy(flag)
-        self.n_loose = int(flag.sum())
-        self.n_phys, self.n_float = len(phys), len(flo)
         # the substeps' particles: the physical ones and the floating ones a
         # spring ties to them (ascending ids), ti_kernels.garment_step.hybrid_substeps
         ij = self.sim.model.host.spring_ij
@@ -192,6 +186,15 @@ class HybridLayers:
         ids[:len(act)] = act
         self.active_ids.from_numpy(ids)
         self.n_active = len(act)
+        flag = np.zeros(self.floating.shape[0], np.int32)
+        flag[flo] = 2
+        flag[np.flatnonzero(is_flo & edge)] = 1
+        self.floating.from_numpy(flag)
+        flag[:] = 0
+        flag[np.flatnonzero(lab_p == L.LOOSE)] = 1
+        self.loose.from_numpy(flag)
+        self.n_loose = int(flag.sum())
+        self.n_phys, self.n_float = len(phys), len(flo)
         self.labels = labels.astype(np.int8)
         self.version += 1
         assert len(lab_p) == 2 * V

@@ -50,23 +50,25 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                     # outputs: x, v, a, v_pred (in place)
                     x: ti.template(), v: ti.template(), a: ti.template(), v_pred: ti.template()):
     """`garment_substeps` for the physical layers only: particles with
-    floating[i] == 0 (tight and loose) as there; the floating ones slide from
-    x_start to their guide x_goal over the frame, a moving boundary (their
-    velocity the slide's, for the dashpots), and get no forces: the near-rigid
-    solve places them after the substeps (ti_kernels.near_rigid).
+    floating[i] == 0 (tight and loose) as there; the floating ones a spring
+    ties to a physical one (floating[i] == 1) slide from x_start to their guide
+    x_goal over the frame, a moving boundary (their velocity the slide's, for
+    the dashpots); no floating particle gets forces, and those with
+    floating[i] == 2 are left alone: no spring of a physical particle reads
+    them, and the near-rigid solve after the substeps starts every floating
+    particle at its guide (ti_kernels.near_rigid). Sliding them too cost
+    about 1.6 ns a particle and substep (the sweater at 0/1/0: physics 74 ->
+    58 ms a frame without, by the flag).
 
     Which particles the loops visit (static `use_list`): False, all n, by the
-    flag; True, the n ids in `active` (the physical particles and the floating
-    ones a spring ties to them, knit.hybrid.HybridLayers._set_order): the other
-    floating particles would slide for nobody, since the near-rigid solve
-    starts every floating particle at its guide, so the list gives bit for bit
-    what a list of every particle gives (tests/test_layers.py). Against the
-    flag loop it differs by rounding only (the two compile to a different
-    instruction order: 2e-6 m after a frame). Looping over ids costs more per
-    particle than the plain loop, so the list pays only where few particles
-    are physical; `serial` (static) runs the loops on the calling thread, for
-    lists so short that waking the worker threads costs more (knit.sim's
-    LIST_SHARE and SERIAL_BELOW say when).
+    flag; True, the n ids in `active` (the physical ones and those with
+    floating[i] == 1, knit.hybrid.HybridLayers._set_order). Both give bit for
+    bit the same (fast-math off; tests/test_layers.py; with it on, the two
+    compile to a different instruction order: 2e-6 m after a frame). Looping
+    over ids costs more per physical particle than the plain loop, so the list
+    pays only where few particles are physical; `serial` (static) runs the
+    loops on the calling thread, for lists so short that waking the worker
+    threads costs more (knit.sim's LIST_SHARE and SERIAL_BELOW say when).
     With `self_collide` (static), particles with self-collision pairs this
     frame (the loose layer's) add the pairs' repulsion (ti_kernels.self_collision)."""
     for u in ti.static(range(steps)):
@@ -81,7 +83,7 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                 if inv_mass[i] > 0.0:
                     collide_particle(i, alpha, x, v, v_pred, plane0, plane1, plane_v, margin,
                                      friction)
-            else:       # v = v_pred = the slide's velocity, set by predict_guides
+            elif floating[i] == 1:      # v = v_pred = the slide's velocity (predict_guides)
                 x[i] = x_start[i] + alpha * (x_goal[i] - x_start[i])
         ti.loop_config(serialize=serial)
         for k in range(n):
