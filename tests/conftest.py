@@ -17,7 +17,9 @@ def ti_cpu():
     import taichi as ti
     from knit.taichi_setup import short_debug_info
     short_debug_info()                      # as the command line does (knit.cli.init_taichi)
-    ti.init(arch=ti.cpu, default_fp=ti.f32, offline_cache=True)
+    from knit.cli import OFFLINE_CACHE_BYTES
+    ti.init(arch=ti.cpu, default_fp=ti.f32, offline_cache=True,    # the cache as the command line's
+            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
     return ti
 
 try:    # property tests draw the same examples on every run: CI is deterministic
