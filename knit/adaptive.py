@@ -279,6 +279,7 @@ class GarmentRemesher:
         self.garment = garment
         self.reference = garment_charts(garment)
         self.ref_mesh = [rm.RemeshMesh(garment.vertices[c.vertex], c.u, None, c.faces) for c in self.reference]
+        self.ref_grid = [rm.FaceGrid(m) for m in self.ref_mesh]   # locate's search grids, built once
         # kg per m^2 of material area, per reference face: the rest garment's
         # areal density carried through each chart's distortion
         self.kappa = []
@@ -316,10 +317,10 @@ class GarmentRemesher:
         mass, the face's mass the reference density integrated over its
         material area (6-point quadrature, each point located in the reference)."""
         m = np.zeros(mesh.vertex_count)
-        for c, ref, kappa in zip(mesh.charts, self.ref_mesh, self.kappa):
+        for c, ref, grid, kappa in zip(mesh.charts, self.ref_mesh, self.ref_grid, self.kappa):
             tri = c.u[c.faces]                                          # (f,3,2)
             pts = np.einsum("qk,fkd->fqd", _QP, tri).reshape(-1, 2)
-            face, _ = rm.locate(ref, pts)
+            face, _ = rm.locate(ref, pts, grid=grid)
             k = (kappa[face].reshape(len(c.faces), -1) * _QW).sum(axis=1)
             mf = k * 0.5 * rm._cross2(c.u, c.faces) / 3.0
             for j in range(3):
@@ -328,7 +329,7 @@ class GarmentRemesher:
 
     def rest_positions(self, chart_index: int, u: np.ndarray) -> np.ndarray:
         ref = self.ref_mesh[chart_index]
-        face, bary = rm.locate(ref, u)
+        face, bary = rm.locate(ref, u, grid=self.ref_grid[chart_index])
         return rm.interpolate(ref, ref.x, face, bary)
 
     def from_uniform(self, values: np.ndarray) -> np.ndarray:
@@ -799,7 +800,7 @@ def course_frames(remesher: "GarmentRemesher", mesh: AdaptiveMesh):
         P, U = mesh.X[gv], ch.u[ch.faces]                      # (f,3,3), (f,3,2)
         E3 = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]], axis=2)      # (f,3,2)
         E2 = np.stack([U[:, 1] - U[:, 0], U[:, 2] - U[:, 0]], axis=2)      # (f,2,2)
-        face, _ = rm.locate(remesher.ref_mesh[ci], U.mean(axis=1))
+        face, _ = rm.locate(remesher.ref_mesh[ci], U.mean(axis=1), grid=remesher.ref_grid[ci])
         t = np.einsum("fij,fj->fi", E3, np.linalg.solve(E2, remesher.course_dir[ci][face][..., None])[..., 0])
         n = np.cross(E3[..., 0], E3[..., 1])
         area = 0.5 * np.linalg.norm(n, axis=1)
@@ -849,7 +850,8 @@ def build_adaptive_cuboid(remesher: "GarmentRemesher", g: Garment, mesh: Adaptiv
     k_edge = np.zeros(len(e))
     cosang = np.zeros(len(e))
     for ci, (gv, d, area, _) in enumerate(course_frames(remesher, mesh)):
-        ref_face, _ = rm.locate(remesher.ref_mesh[ci], mesh.charts[ci].u[mesh.charts[ci].faces].mean(axis=1))
+        ref_face, _ = rm.locate(remesher.ref_mesh[ci], mesh.charts[ci].u[mesh.charts[ci].faces].mean(axis=1),
+                                grid=remesher.ref_grid[ci])
         kf = fit_edge_stiffness(d, area, moduli[ci][ref_face])
         a, bb = gv, np.roll(gv, -1, axis=1)
         idx = np.searchsorted(key, (np.minimum(a, bb) * nv + np.maximum(a, bb)).ravel())

@@ -910,36 +910,55 @@ def _closest_on_triangle(p, a, b, c):
     return best_d, best_w
 
 
-def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+class FaceGrid:
+    """A mesh's faces binned into a uniform hash grid over material space by
+    their bounding boxes (`locate`'s search structure): build it once for a
+    mesh that does not change and pass it to every `locate` in it."""
+
+    def __init__(self, mesh: RemeshMesh, cell: float | None = None):
+        u, f = mesh.u, mesh.faces
+        self.tri = tri = u[f]                                         # (F,3,2)
+        lo, hi = tri.min(axis=1), tri.max(axis=1)
+        if cell is None:
+            cell = float(np.sqrt(np.abs(mesh.material_areas()).mean()))
+        self.cell = cell
+        self.org = org = lo.min(axis=0)
+        self.dims = dims = np.maximum(np.ceil((hi.max(axis=0) - org) / cell).astype(np.int64), 1)
+        i0 = np.clip(np.floor((lo - org) / cell).astype(np.int64), 0, dims - 1)
+        i1 = np.clip(np.floor((hi - org) / cell).astype(np.int64), 0, dims - 1)
+        span = i1 - i0 + 1
+        cnt = span[:, 0] * span[:, 1]
+        frep = np.repeat(np.arange(len(f)), cnt)
+        off = np.arange(len(frep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        cx = i0[frep, 0] + off % span[frep, 0]
+        cy = i0[frep, 1] + off // span[frep, 0]
+        cid = cy * dims[0] + cx
+        self.bin_face = frep[np.argsort(cid, kind="stable")]
+        self.start = np.zeros(dims[0] * dims[1] + 1, np.int64)
+        self.start[1:] = np.cumsum(np.bincount(cid, minlength=dims[0] * dims[1]))
+        self._centroids = None
+
+    def centroid_tree(self):
+        if self._centroids is None:
+            self._centroids = cKDTree(self.tri.mean(axis=1))
+        return self._centroids
+
+
+def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None,
+           grid: FaceGrid | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Containing face and barycentrics of material-space points (P,2) m.
 
     Faces are binned into a uniform hash grid over material space by their
-    bounding boxes (cell: default the root of the mean face area), each point
-    tests only the faces of its cell, so the cost is about O(P + F). A point in
-    no face (outside the mesh) gets the nearest face among those of the 8
-    nearest face centroids, with the barycentrics of the nearest point on it
-    (clamped: all >= 0). Returns face (P,) int64 and bary (P,3) float64."""
+    bounding boxes (cell: default the root of the mean face area; `grid`: one
+    built before for this mesh, FaceGrid), each point tests only the faces of
+    its cell, so the cost is about O(P + F). A point in no face (outside the
+    mesh) gets the nearest face among those of the 8 nearest face centroids,
+    with the barycentrics of the nearest point on it (clamped: all >= 0).
+    Returns face (P,) int64 and bary (P,3) float64."""
     pts = np.asarray(points_u, np.float64).reshape(-1, 2)
-    u, f = mesh.u, mesh.faces
-    tri = u[f]                                                    # (F,3,2)
-    lo, hi = tri.min(axis=1), tri.max(axis=1)
-    if cell is None:
-        cell = float(np.sqrt(np.abs(mesh.material_areas()).mean()))
-    org = lo.min(axis=0)
-    dims = np.maximum(np.ceil((hi.max(axis=0) - org) / cell).astype(np.int64), 1)
-    i0 = np.clip(np.floor((lo - org) / cell).astype(np.int64), 0, dims - 1)
-    i1 = np.clip(np.floor((hi - org) / cell).astype(np.int64), 0, dims - 1)
-    span = i1 - i0 + 1
-    cnt = span[:, 0] * span[:, 1]
-    frep = np.repeat(np.arange(len(f)), cnt)
-    off = np.arange(len(frep)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    cx = i0[frep, 0] + off % span[frep, 0]
-    cy = i0[frep, 1] + off // span[frep, 0]
-    cid = cy * dims[0] + cx
-    order = np.argsort(cid, kind="stable")
-    bin_face = frep[order]
-    start = np.zeros(dims[0] * dims[1] + 1, np.int64)
-    start[1:] = np.cumsum(np.bincount(cid, minlength=dims[0] * dims[1]))
+    f = mesh.faces
+    g = grid if grid is not None else FaceGrid(mesh, cell)
+    tri, org, dims, cell, start, bin_face = g.tri, g.org, g.dims, g.cell, g.start, g.bin_face
     pc = np.clip(np.floor((pts - org) / cell).astype(np.int64), 0, dims - 1)
     pi, p = _expand(start, pc[:, 1] * dims[0] + pc[:, 0])
     fi = bin_face[p]
@@ -958,7 +977,7 @@ def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None)
     miss = np.nonzero(face < 0)[0]
     if len(miss):
         k = min(8, len(f))
-        _, near = cKDTree(tri.mean(axis=1)).query(pts[miss], k=k)
+        _, near = g.centroid_tree().query(pts[miss], k=k)
         near = near.reshape(len(miss), k)
         d, wts = _closest_on_triangle(pts[miss][:, None, :], tri[near, 0], tri[near, 1], tri[near, 2])
         j = np.argmin(d, axis=1)
