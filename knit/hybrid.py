@@ -64,6 +64,13 @@ def single_layer(ratios) -> int:
     return int(np.argmax(ratios))
 
 
+def _fill(field, values: np.ndarray):
+    """Write values into the head of an i32 field allocated for the capacity; zeros after."""
+    out = np.zeros(field.shape[0], np.int32)
+    out[:len(values)] = values
+    field.from_numpy(out)
+
+
 class HybridLayers:
     """Layers of one KnitSim: labels, the floating solve and the dynamic data."""
 
@@ -168,32 +175,21 @@ class HybridLayers:
     def _set_order(self, labels: np.ndarray):
         V = self.V
         lab_p = np.concatenate([labels, labels])          # inner = i, outer = V + i
-        phys = np.flatnonzero(lab_p != L.FLOATING)
-        flo = np.flatnonzero(lab_p == L.FLOATING)
-        order = np.zeros(self.order.shape[0], np.int32)
-        order[:len(phys)] = phys
-        order[len(phys):len(phys) + len(flo)] = flo
-        self.order.from_numpy(order)
+        is_flo = lab_p == L.FLOATING
+        phys, flo = np.flatnonzero(~is_flo), np.flatnonzero(is_flo)
+        _fill(self.order, np.concatenate([phys, flo]))
         # the substeps' particles: the physical ones and the floating ones a
         # spring ties to them (ascending ids), ti_kernels.garment_step.hybrid_substeps
         ij = self.sim.model.host.spring_ij
-        is_flo = lab_p == L.FLOATING
-        cut = is_flo[ij[:, 0]] != is_flo[ij[:, 1]]
-        edge = np.zeros(len(lab_p), bool)
-        edge[ij[cut].ravel()] = True
-        act = np.flatnonzero(~is_flo | edge).astype(np.int32)
-        ids = np.zeros(self.active_ids.shape[0], np.int32)
-        ids[:len(act)] = act
-        self.active_ids.from_numpy(ids)
+        tied = np.zeros(len(lab_p), bool)
+        tied[ij[is_flo[ij[:, 0]] != is_flo[ij[:, 1]]].ravel()] = True
+        act = np.flatnonzero(~is_flo | tied)
+        _fill(self.active_ids, act)
         self.n_active = len(act)
-        flag = np.zeros(self.floating.shape[0], np.int32)
-        flag[flo] = 2
-        flag[np.flatnonzero(is_flo & edge)] = 1
-        self.floating.from_numpy(flag)
-        flag[:] = 0
-        flag[np.flatnonzero(lab_p == L.LOOSE)] = 1
-        self.loose.from_numpy(flag)
-        self.n_loose = int(flag.sum())
+        _fill(self.floating, np.where(is_flo, np.where(tied, 1, 2), 0))
+        loose = lab_p == L.LOOSE
+        _fill(self.loose, loose)
+        self.n_loose = int(loose.sum())
         self.n_phys, self.n_float = len(phys), len(flo)
         self.labels = labels.astype(np.int8)
         self.version += 1
