@@ -272,6 +272,7 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     from knit.layers import vertex_adjacency
     from knit.guard import SimulationError
     from knit.sim import KnitSim, StageTimes
+    from knit.render import focal_px
     from knit.yarn import time_update
     STAGES = StageTimes.STAGES                     # the columns of _stage_totals
     builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
@@ -352,7 +353,8 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
             yg_adaptive.embed_at_rest(sim)
             y_geom = yg_adaptive
         y = time_update(y_geom, sim.model.x, camera_pos=tuple(scene.render.camera_position),
-                        repeats=plan.yarn_repeats)       # yarn geometry on the final state
+                        repeats=plan.yarn_repeats,       # yarn geometry on the final state,
+                        focal_px=focal_px(scene.render.height, scene.render.fov))  # as drawn
         yarn = y if name == REFERENCE else yarn
         stage["yarn"] = float(y["ms_per_frame"])
         stage["render"] = None                 # rasterising: measured once, after (time_render)

@@ -594,7 +594,7 @@ class ViewPainter:
         self.r.view = view if view in ("both", "yarn") else "surface"
         keep = np.ones(len(self.r.garment_faces), bool)
         if view == "yarn":
-            self.r.yarn.relevel(camera_pos, x_field=self.sim.model.x)
+            self.r.yarn.relevel(camera_pos, x_field=self.sim.model.x, focal_px=self.r.focal_px)
             cov = self.r.yarn.covered_vertices()
             keep = ~cov[self.r.garment_faces - self.n_body].all(axis=1)
         self.r.set_surface_faces(keep)
@@ -609,6 +609,7 @@ class ViewPainter:
         full[:len(col)] = col                                     # (an adaptive mesh has fewer)
         self._layer_staging.from_numpy(full)
         rb.copy_positions(self._layer_staging, 0, self.n_garment, self.n_body, self.r.colors)
+        self.r.changed()
 
     # ---- drawing
     def draw(self, view: str, camera_pos):
@@ -637,41 +638,37 @@ class ViewPainter:
         self._lights()
         s = r.scene
         nb, nf = 3 * self.n_body_faces, 3 * r.n_prefix_faces
-        common = dict(indices=r.indices, normals=r.normals, per_vertex_color=r.colors,
-                      two_sided=True)
         if view in ("surface", "layers"):
-            s.mesh(r.verts, index_count=nf, **common)
+            r.mesh(nf)
         elif view == "body":
-            s.mesh(r.verts, index_count=nb, **common)
+            r.mesh(nb)
         elif view == "bonding":                # the yarn's bonding points, without the tubes
             y = r.yarn
             y.compute_points(sim.model.x)
-            s.mesh(r.verts, index_count=nb, **common)
+            r.mesh(nb)
             s.particles(y.bp, radius=0.45 * sim.scene.gauge.yarn_diameter, color=(0.1, 0.35, 0.8),
                         index_count=y.n_bp)
         elif view == "particles":
-            s.mesh(r.verts, index_count=nb, **common)
+            r.mesh(nb)
             s.particles(sim.model.x, radius=0.3 * sim.scene.gauge.wale_spacing,
                         color=(0.85, 0.25, 0.3), index_count=sim.particle_count)
         elif view == "springs":
             idx, n = self._spring_lines()
-            s.mesh(r.verts, index_count=nb, **common)
+            r.mesh(nb)
             s.lines(sim.model.x, width=1.0, indices=idx, color=(0.9, 0.3, 0.3), index_count=n)
         elif view == "adaptive":               # the lesson: the remesher's mesh, riding along
             mesh = self.adaptive_mesh()
             mesh.follow(sim, r.surface_layer)
-            s.mesh(r.verts, index_count=nf, **common)
+            r.mesh(nf)
             s.lines(mesh.x, width=1.0, indices=mesh.lines, color=(0.08, 0.08, 0.1),
                     index_count=2 * mesh.edge_count)
         elif view == "mesh":
-            s.mesh(r.verts, index_count=nb, **common)
-            s.mesh(r.verts, indices=r.indices, normals=r.normals, color=(0.1, 0.1, 0.1),
-                   index_offset=nb, index_count=nf - nb, show_wireframe=True)
+            r.mesh(nb)
+            r.mesh(nf - nb, index_offset=nb, color=(0.1, 0.1, 0.1), wireframe=True)
         elif view == "proxy":
             v, n, c, f = self._proxy_fields()
             s.mesh(v, indices=f, normals=n, per_vertex_color=c, two_sided=True)
-            s.mesh(r.verts, indices=r.indices, normals=r.normals, color=(0.1, 0.1, 0.1),
-                   index_offset=nb, index_count=nf - nb, show_wireframe=True)
+            r.mesh(nf - nb, index_offset=nb, color=(0.1, 0.1, 0.1), wireframe=True)
         r.canvas.scene(s)
 
     def _lights(self):

@@ -1,8 +1,18 @@
 """Taichi GGUI rendering: one window (shown, or headless with show_window=False).
 
-Everything is drawn in ONE `scene.mesh` call: the software Vulkan driver grows
+Everything is drawn in ONE mesh call: the software Vulkan driver grows
 memory by about 0.3 MB for every mesh call per frame. Normals are computed by
 our kernels and passed in, so GGUI runs no normals kernel of its own.
+
+The call is `Renderer.mesh`, not `scene.mesh`: Taichi 1.7.4's `scene.mesh`
+packs the WHOLE vertex field into a fresh vertex buffer and copies the whole
+index field to numpy on every call, whatever vertex_count and index_count
+say; the yarn's fields are sized for its triangle budget (600,000), so a
+frame paid for 600,000 vertices even when none of the yarn was drawn (draw
+13 ms and show 23 ms against 2 and 8 for the same frame from small fields,
+960x540 on lavapipe). `mesh` packs only the vertices drawn into a vertex
+buffer kept between frames, keeps a host copy of the indices that changes
+only when they do, and hands both to the scene's own (C++) mesh call.
 
 Views: `surface` draws the body and the garment's outer particle layer;
 `both` draws the body, the inner layer (the fabric behind the loops) and the
@@ -11,6 +21,8 @@ where the level of detail leaves loops undrawn; `layers` draws the outer
 layer coloured by the hybrid model's layer (LAYER_COLORS).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import taichi as ti
@@ -25,6 +37,12 @@ LAYER_COLORS = np.array([[0.20, 0.45, 0.85],     # tight: blue, held by the body
                          [0.95, 0.75, 0.20],     # floating: amber, near-rigid
                          [0.80, 0.22, 0.25]],    # loose: red, folds
                         np.float32)
+
+
+def focal_px(height: int, fov_deg: float) -> float:
+    """Pixels per unit of size over distance on screen: the image height over
+    2 tan(fov / 2), fov vertical (GGUI's Camera.fov)."""
+    return float(height) / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
 
 
 class Renderer:
@@ -71,6 +89,11 @@ class Renderer:
         self._prefix_idx = ti.field(ti.i32, shape=3 * self.n_prefix_faces)   # staging
         self._body_field = ti.Vector.field(3, ti.f32, shape=n_body)           # m, skinned body
         self._color_staging = ti.Vector.field(3, ti.f32, shape=n)
+        self._version = self._index_version = 0       # bumped when the buffers change
+        self._vbo_key, self._vbo_rows = None, 0         # what the packed rows hold
+        self._idx_key, self._idx_rows = None, 0
+        self._vbo = np.zeros((self.verts.shape[0], 12), np.float32)   # GGUI's vertex layout
+        self._idx = np.zeros(self.indices.shape[0], np.int32)         # host copy of indices
         self.set_garment_colors(garment_colors)
         self.set_surface_faces(np.ones(len(garment_faces), bool))
         self.window = ti.ui.Window(title, self.size, show_window=show_window, vsync=show_window)
@@ -81,6 +104,8 @@ class Renderer:
         self.camera.lookat(*cfg.camera_lookat)
         self.camera.up(0.0, 1.0, 0.0)
         self.camera.fov(cfg.fov)
+        # px per (size / distance) on screen: the yarn's level of detail (knit.yarn)
+        self.focal_px = focal_px(self.size[1], cfg.fov)
 
     def set_garment_colors(self, garment_colors: np.ndarray):
         """Per-vertex colours (Vg, 3) in [0, 1] of the garment surface (the body's stay)."""
@@ -91,6 +116,7 @@ class Renderer:
         col[self.n_body:self.n_body + len(garment_colors)] = garment_colors
         self._color_staging.from_numpy(col)
         rb.copy_vectors(self._color_staging, n, self.colors)
+        self.changed()
 
     def set_surface_faces(self, keep: np.ndarray):
         """Draw only the garment triangles where keep (F,) is true; the others
@@ -99,6 +125,30 @@ class Renderer:
         g[:len(self.garment_faces)] = np.where(keep[:, None], self.garment_faces, 0)
         self._prefix_idx.from_numpy(np.concatenate([self.body_faces, g]).reshape(-1))
         rb.copy_ints(self._prefix_idx, 3 * self.n_prefix_faces, self.indices)
+        self.changed(indices=True)
+
+    def attach_yarn(self, yarn):
+        """Move to another YarnGeometry's buffers (its leading slots reserved
+        as at construction), the body's and surface's colours and faces
+        carried over."""
+        n = self.n_body + self.n_garment
+        col = self.colors.to_numpy()[:n]
+        self.yarn = yarn
+        self.verts, self.normals, self.colors, self.indices = (yarn.vertices, yarn.normals,
+                                                               yarn.colors, yarn.indices)
+        full = self.colors.to_numpy()
+        full[:n] = col
+        self.colors.from_numpy(full)
+        self._vbo = np.zeros((self.verts.shape[0], 12), np.float32)
+        self._idx = np.zeros(self.indices.shape[0], np.int32)
+        self.set_surface_faces(np.ones(len(self.garment_faces), bool))
+
+    def changed(self, indices: bool = False):
+        """Say that the buffers were written (colours, positions; with
+        indices, the index buffer too), so the next `mesh` packs them again."""
+        self._version += 1
+        if indices:
+            self._index_version += 1
 
     def set_mesh(self, faces: np.ndarray, n_vertices: int, garment_colors: np.ndarray):
         """Draw the garment surface from a new simulation mesh (a remesh): its
@@ -126,29 +176,58 @@ class Renderer:
         rb.clear_normals(n, self.normals)
         rb.accumulate_normals_range(self.verts, self.indices, self.n_prefix_faces, self.normals)
         rb.normalize_normals(n, self.normals)
+        self.changed()
         if self.yarn is not None:
             relevel = self.yarn._needs_relevel(camera_pos)
-            self.yarn.update(particles_x, camera_pos=camera_pos)
+            self.yarn.update(particles_x, camera_pos=camera_pos, focal_px=self.focal_px)
             if relevel and self.view == "yarn":
                 cov = self.yarn.covered_vertices()
                 gf = self.garment_faces - self.n_body
                 self.set_surface_faces(~cov[gf].all(axis=1))
 
-    def draw(self):
-        """Draw one frame into the canvas, in one mesh call."""
+    def lights(self):
+        """Background, camera and lights of a frame (before its mesh calls)."""
         self.canvas.set_background_color(tuple(self.cfg.background))
         self.scene.set_camera(self.camera)
         self.scene.ambient_light((0.35, 0.35, 0.38))
         cp = np.asarray(self.cfg.camera_position)
         self.scene.point_light(pos=tuple(cp + np.array([1.5, 2.0, 0.5])), color=(0.8, 0.8, 0.8))
+
+    def draw(self):
+        """Draw one frame into the canvas, in one mesh call."""
+        self.lights()
         if self.yarn is not None:
-            self.scene.mesh(self.verts, indices=self.indices, normals=self.normals,
-                            per_vertex_color=self.colors, vertex_count=self.yarn.vertex_count,
-                            index_count=self.yarn.index_count, two_sided=True)
+            self.mesh(self.yarn.index_count, vertex_count=self.yarn.vertex_count)
         else:
-            self.scene.mesh(self.verts, indices=self.indices, normals=self.normals,
-                            per_vertex_color=self.colors, two_sided=True)
+            self.mesh(3 * self.n_prefix_faces)
         self.canvas.scene(self.scene)
+
+    def mesh(self, index_count: int, index_offset: int = 0, vertex_count: int | None = None,
+             color=None, wireframe: bool = False):
+        """One mesh call on these buffers: triangles index_offset/3 .. (index_offset
+        + index_count)/3 of `indices` over the first vertex_count vertices
+        (default: body and surface); per-vertex colours, or one `color`
+        (r, g, b). Packs what changed since the last call (module docstring)."""
+        nv = self.n_body + self.n_garment if vertex_count is None else int(vertex_count)
+        ni = int(index_offset) + int(index_count)
+        yv = (-1, -1) if self.yarn is None else (self.yarn.version, self.yarn.index_version)
+        key = (self._version, yv[0])
+        if key != self._vbo_key:
+            self._vbo_key, self._vbo_rows = key, 0
+        if nv > self._vbo_rows:
+            rb.pack_vertices(self.verts, self.normals, self.colors, nv, self._vbo)
+            self._vbo_rows = nv
+        key = (self._index_version, yv[1])
+        if key != self._idx_key:
+            self._idx_key, self._idx_rows = key, 0
+        if ni > self._idx_rows:
+            rb.ints_to_array(self.indices, ni, self._idx)
+            self._idx_rows = ni
+        from taichi.ui.utils import get_field_info
+        self.scene.scene.mesh(get_field_info(self._vbo[:nv]), color is None,
+                              get_field_info(self._idx[:ni]),
+                              tuple(color) if color is not None else (0.5, 0.5, 0.5),
+                              True, int(index_count), int(index_offset), nv, 0, bool(wireframe))
 
     def capture(self) -> np.ndarray:
         """The drawn frame as (H, W, 3) uint8. Headless: call once per frame."""

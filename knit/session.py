@@ -83,15 +83,8 @@ class Session:
         from knit.chart import pattern_chart
         chart = pattern_chart(pattern) if pattern else None
         yarn = self._yarn(chart)
-        r = self.renderer
-        n = r.n_body + r.n_garment
-        col = r.colors.to_numpy()[:n]
-        r.yarn, self.yarn = yarn, yarn
-        r.verts, r.normals, r.colors, r.indices = yarn.vertices, yarn.normals, yarn.colors, yarn.indices
-        full = r.colors.to_numpy()
-        full[:n] = col
-        r.colors.from_numpy(full)
-        r.set_surface_faces(np.ones(len(r.garment_faces), bool))
+        self.renderer.attach_yarn(yarn)
+        self.yarn = yarn
         self.chart_name = pattern or self.scene.pattern
         self._reembed(yarn)
 

@@ -2,7 +2,7 @@
 ready for ONE `scene.mesh` call; and the yarn centrelines for export.
 
     yg = YarnGeometry(garment, chart, scene.gauge, budget_triangles=600_000)
-    yg.update(sim.model.x, camera_pos=(0.0, 1.25, 2.6))      # every frame
+    yg.update(sim.model.x, camera_pos=(0.0, 1.25, 2.6), focal_px=742.0)   # every frame
     scene.mesh(yg.vertices, indices=yg.indices, normals=yg.normals,
                per_vertex_color=yg.colors, vertex_count=yg.vertex_count,
                index_count=yg.index_count, two_sided=True)
@@ -12,7 +12,13 @@ segment) of LEVELS, from (3 sides, 1 sample) to (8 sides, 4 samples); it
 costs 2 * sides * samples * segments triangles (a knit loop has 16 spline
 segments: 96 triangles at the coarsest level, 512 at the finest). With a
 camera, the candidates are the loops facing it (surface normal toward the
-camera), nearest first; without one, every loop in knitting order. The
+camera), nearest first; without one, every loop in knitting order. Given
+the camera's focal length in pixels too (`focal_px`, the Renderer's), a
+loop's tube diameter on screen, d = yarn_diameter * focal_px / distance,
+caps its level (`finest_levels`): a yarn under MIN_YARN_PX wide is not
+drawn (sub-pixel tubes only alias, see README), and a loop gets no level
+finer than the first whose polygon of `sides` stays within
+MAX_POLYGON_ERROR_PX of the circle (r (1 - cos(pi / sides)), r = d / 2). The
 budget first gives the coarsest level to as many candidates as it holds,
 nearest first (loops left out are not drawn: shade the garment surface
 there, see `covered_vertices`); what is left then upgrades the nearest loops
@@ -32,6 +38,22 @@ from ti_kernels import tubes as tk
 from ti_kernels.bonding import compute_bonding_points
 
 LEVELS = ((3, 1), (3, 2), (4, 2), (6, 3), (8, 4))     # (sides, samples per segment), coarse -> fine
+MIN_YARN_PX = 1.0            # px, the narrowest tube drawn (on screen, at the loop's distance)
+MAX_POLYGON_ERROR_PX = 0.25  # px, how far a tube's polygon may fall inside its circle
+
+
+def finest_levels(diameter_px: np.ndarray) -> np.ndarray:
+    """(L,) int: the finest level index each loop needs for its tube diameter
+    on screen (px), -1 where it is under MIN_YARN_PX. Level l > 0 is needed
+    only once the sides of level l - 1 leave more than MAX_POLYGON_ERROR_PX
+    between polygon and circle: r (1 - cos(pi / sides)) > error, r = d / 2."""
+    d = np.asarray(diameter_px, np.float64)
+    out = np.where(d >= MIN_YARN_PX, 0, -1).astype(np.int64)
+    for lv in range(1, len(LEVELS)):
+        sides = LEVELS[lv - 1][0]
+        gap = 0.5 * d * (1.0 - np.cos(np.pi / sides))
+        out = np.where((out == lv - 1) & (gap > MAX_POLYGON_ERROR_PX), lv, out)
+    return out
 
 STITCH_COLORS = {Stitch.KNIT: (0.80, 0.22, 0.25), Stitch.PURL: (0.25, 0.45, 0.80),
                  Stitch.TUCK: (0.95, 0.70, 0.20), Stitch.MISS: (0.30, 0.70, 0.35),
@@ -102,8 +124,10 @@ class YarnGeometry:
         self.level_of_loop = -np.ones(self.n_loops, np.int8)
         self._camera, self._frames_since, self._fresh, self._levels_set = None, 0, True, False
         self._x = None
+        self._points_stale = False
         self.vertex_count = self.vertex_offset
         self.index_count = self.index_offset
+        self.version = self.index_version = 0    # bumped when the tubes / the indices are rewritten
 
     # ---------------------------------------------------------------- setup
     def _static_fields(self, pl: LoopPlacement):
@@ -159,10 +183,14 @@ class YarnGeometry:
         """(L, levels) triangles of each loop at each level."""
         return np.stack([2 * s * S * nseg for s, S in LEVELS], axis=1)
 
-    def choose_levels(self, centres=None, normals=None, camera_pos=None) -> np.ndarray:
-        """Level index per loop (-1: not drawn) for the budget; see the module docstring."""
+    def choose_levels(self, centres=None, normals=None, camera_pos=None,
+                      focal_px: float | None = None) -> np.ndarray:
+        """Level index per loop (-1: not drawn) for the budget; see the module
+        docstring. focal_px (with a camera): the image height over
+        2 tan(fov / 2), so that a size s at distance r spans s focal_px / r px."""
         cost = self.level_costs(self.loop_seg)
         level = -np.ones(self.n_loops, np.int8)
+        finest = np.full(self.n_loops, len(LEVELS) - 1)
         if camera_pos is None:
             order = np.arange(self.n_loops)
         else:
@@ -171,12 +199,16 @@ class YarnGeometry:
             dist = np.linalg.norm(to_cam, axis=1)
             order = np.nonzero(facing)[0]
             order = order[np.argsort(dist[order], kind="stable")]
+            if focal_px is not None:
+                finest = finest_levels(2.0 * self.radius * float(focal_px) / np.maximum(dist, 1e-9))
+                order = order[finest[order] >= 0]     # a prefix: finest falls with distance
         c0 = np.cumsum(cost[order, 0])
         n0 = int(np.searchsorted(c0, self.budget, side="right"))
         level[order[:n0]] = 0
         left = self.budget - (int(c0[n0 - 1]) if n0 else 0)
         drawn = order[:n0]
         for lv in range(1, len(LEVELS)):
+            drawn = drawn[finest[drawn] >= lv]
             extra = np.cumsum(cost[drawn, lv] - cost[drawn, lv - 1])
             m = int(np.searchsorted(extra, left, side="right"))
             if m == 0:
@@ -186,9 +218,10 @@ class YarnGeometry:
             drawn = drawn[:m]
         return level
 
-    def relevel(self, camera_pos=None, x_field=None):
+    def relevel(self, camera_pos=None, x_field=None, focal_px: float | None = None):
         """Choose levels now (for the bonding points of the last update, or of
-        x_field) and rebuild the index and colour buffers."""
+        x_field; focal_px as `choose_levels`) and rebuild the index and colour
+        buffers."""
         if x_field is not None:
             self._x = x_field
             self.compute_points(x_field)
@@ -197,7 +230,7 @@ class YarnGeometry:
             tk.loop_centres(self.bp, self._x, self.bp_tri, self.bp_bary, self.n_vertices,
                             self.loop_p0, self.loop_npts, self.n_loops, self._centre, self._normal)
             centres, normals = self._centre.to_numpy(), self._normal.to_numpy()
-        level = self.choose_levels(centres, normals, camera_pos)
+        level = self.choose_levels(centres, normals, camera_pos, focal_px)
         self.apply_levels(level)
         self._camera = None if camera_pos is None else np.asarray(camera_pos, np.float64)
         self._frames_since = 0
@@ -221,6 +254,8 @@ class YarnGeometry:
                      (self.draw_vbase, vbase), (self.draw_ibase, ibase), (self.draw_vcount, vcount)):
             f.from_numpy(pad(a))
         self._fresh = True
+        self.version += 1
+        self.index_version += 1
         self.vertex_count = self.vertex_offset + int(vcount.sum())
         self.index_count = self.index_offset + int(icount.sum())
         if self.n_draw:
@@ -234,6 +269,7 @@ class YarnGeometry:
         """The bonding points `bp` from the particles x (2V,) vec3 (no tubes)."""
         compute_bonding_points(x_field, self.bp_tri, self.bp_bary, self.bp_g, self.bp_off,
                                self.n_bp, self.n_vertices, self.bp)
+        self._points_stale = False
 
     def embed_at_rest(self, sim):
         """Embed the yarn in a simulation's current mesh as the lattice put it
@@ -272,18 +308,24 @@ class YarnGeometry:
         self.bp_off.from_numpy(off[self._src].astype(np.float32))
         self._levels_set = False                    # loops' cells changed: choose again
 
-    def update(self, x_field, camera_pos=None):
-        """Bonding points from the particles x (2V,) vec3, then the tubes."""
+    def update(self, x_field, camera_pos=None, focal_px: float | None = None):
+        """Bonding points from the particles x (2V,) vec3, then the tubes
+        (levels chosen again as the module docstring says, with focal_px as
+        `choose_levels`)."""
         self._x = x_field
-        self.compute_points(x_field)
         if self._needs_relevel(camera_pos):
-            self.relevel(camera_pos)
+            self.relevel(camera_pos, x_field=x_field, focal_px=focal_px)
+        elif self.n_draw:
+            self.compute_points(x_field)
+        else:                      # no loop drawn (all under a pixel, say): the points can wait
+            self._points_stale = True
         self._frames_since += 1
         for _ in range(2 if self._fresh else 1):       # a fresh level set first learns its twists
             self._tubes(x_field)
         self._fresh = False
 
     def _tubes(self, x_field):
+        self.version += 1
         if self.n_draw:
             tk.build_tubes(self.bp, x_field, self.bp_tri, self.bp_bary, self.n_vertices,
                            self.loop_p0, self.loop_nseg, self.loop_next, self.draw_loop,
@@ -320,6 +362,8 @@ class YarnGeometry:
 
     def bonding_points_numpy(self) -> np.ndarray:
         """(B,3) the bonding points of the last update, in placement order (unpadded)."""
+        if self._points_stale:
+            self.compute_points(self._x)
         return self.bp.to_numpy()[self.real_slots]
 
     def points_numpy(self, samples: int = 4) -> dict:
@@ -345,18 +389,19 @@ class YarnGeometry:
                 "colors": self.colors.to_numpy()[v0:n], "faces": faces.astype(np.int32)}
 
 
-def time_update(yg: YarnGeometry, x_field, camera_pos=None, repeats: int = 20) -> dict:
+def time_update(yg: YarnGeometry, x_field, camera_pos=None, repeats: int = 20,
+                focal_px: float | None = None) -> dict:
     """Benchmark stage: ms per `update` (best of 3 batches, after warm-up), and
     what it drew. For `bench`, as its own stage next to the physics."""
     import time
     for _ in range(3):
-        yg.update(x_field, camera_pos)
+        yg.update(x_field, camera_pos, focal_px)
     best = float("inf")
     for _ in range(3):
         ti.sync()
         t0 = time.perf_counter()
         for _ in range(repeats):
-            yg.update(x_field, camera_pos)
+            yg.update(x_field, camera_pos, focal_px)
         ti.sync()
         best = min(best, (time.perf_counter() - t0) / repeats)
     return {"ms_per_frame": best * 1e3, "loops": yg.n_loops, "loops_drawn": yg.n_draw,

@@ -62,7 +62,10 @@ def test_schema(quick):
     assert d["peers"][0]["particles"] > 0 and d["core"]["ns_per_particle_substep"] > 0
     # the render stage: one picture of the default view, the same for every run
     rd = d["render"]
-    assert rd["ms_per_frame"] > 0 and rd["frames"] >= 3 and rd["yarn_triangles"] > 0
+    assert rd["ms_per_frame"] > 0 and rd["frames"] >= 3
+    # the yarn stage times what the picture draws (the same level of detail: from the
+    # default camera the preview's yarn is under a pixel wide at 480x270, no tube)
+    assert rd["yarn_triangles"] == d["reference"]["yarn"]["triangles"]
     assert 0.05 < rd["drawn_share"] < 0.95                  # something drawn, not all of it
     for r in d["runs"]:
         if "ms_per_frame" in r:

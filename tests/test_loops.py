@@ -495,6 +495,62 @@ def test_yarn_geometry_budget_levels_and_buffers():
     assert yg.level_of_loop[drawn].max() > 0
 
 
+def test_finest_levels_stop_where_the_polygon_is_within_the_error_on_screen():
+    """finest_levels against its closed form: under MIN_YARN_PX nothing; else
+    level l > 0 only where level l-1's polygon leaves more than
+    MAX_POLYGON_ERROR_PX inside the circle, r (1 - cos(pi / sides)), and no
+    level past the first whose polygon is within it."""
+    from knit.yarn import MAX_POLYGON_ERROR_PX, MIN_YARN_PX, finest_levels
+    d = np.linspace(0.1, 12.0, 2000)
+    lv = finest_levels(d)
+    gap = lambda sides, dd: 0.5 * dd * (1.0 - math.cos(math.pi / sides))
+    assert (np.diff(lv) >= 0).all()
+    for di, l in zip(d, lv):
+        if di < MIN_YARN_PX:
+            assert l == -1
+            continue
+        assert l >= 0
+        if l > 0:
+            assert gap(LEVELS[l - 1][0], di) > MAX_POLYGON_ERROR_PX
+        if l < len(LEVELS) - 1:
+            assert gap(LEVELS[l][0], di) <= MAX_POLYGON_ERROR_PX
+    assert lv[-1] == len(LEVELS) - 1                       # 12 px: the finest level
+
+
+def test_yarn_levels_follow_the_tube_width_on_screen():
+    """With focal_px, a loop's tube diameter on screen D f / distance caps its
+    level (finest_levels) and loops under MIN_YARN_PX are not drawn; the
+    budget, large here, binds nothing."""
+    from knit.yarn import MIN_YARN_PX, finest_levels
+    sw = tube(48, 6)
+    x = ti.Vector.field(3, ti.f32, shape=2 * len(sw.vertices))
+    x.from_numpy(sw.particles(GAUGE.thickness).astype(np.float32))
+    yg = YarnGeometry(sw, COMPOSITIONS["rib2x2"], GAUGE, budget_triangles=2_000_000)
+    cam = np.array([0.0, 0.015, 0.25])
+    yg.update(x, camera_pos=cam)                           # no focal: every facing loop, finest
+    facing = yg.level_of_loop >= 0
+    assert (yg.level_of_loop[facing] == len(LEVELS) - 1).all()
+    centres = np.array([yg.bonding_points_numpy()[yg.placement.loop_start[l]:yg.placement.loop_start[l + 1]].mean(0)
+                        for l in range(yg.n_loops)])
+    dist = np.linalg.norm(centres - cam, axis=1)
+    f = MIN_YARN_PX * np.median(dist[facing]) / D          # 1 px at the median distance
+    yg.relevel(cam, focal_px=f)
+    want = np.where(facing, finest_levels(D * f / dist), -1)
+    close = np.abs(D * f / dist - MIN_YARN_PX) < 1e-3      # f32 centres: leave the ties out
+    np.testing.assert_array_equal(yg.level_of_loop[~close], want[~close])
+    assert 0 < (yg.level_of_loop >= 0).sum() < facing.sum()
+    yg.relevel(cam, focal_px=8.0 * f)                      # 8 px at the median: finer levels
+    assert yg.level_of_loop.max() == len(LEVELS) - 1 and (yg.level_of_loop >= 0).sum() == facing.sum()
+    # all under a pixel: nothing drawn, and the points wait until read, then follow x
+    bp0 = yg.bonding_points_numpy()
+    yg.relevel(cam, focal_px=1e-3 * f)
+    assert yg.n_draw == 0 and yg.triangle_count == 0
+    shift = np.array([0.01, -0.02, 0.005], np.float32)
+    x.from_numpy(x.to_numpy() + shift)
+    yg.update(x, camera_pos=cam, focal_px=1e-3 * f)
+    np.testing.assert_allclose(yg.bonding_points_numpy(), bp0 + shift, atol=1e-6)
+
+
 def test_points_numpy_matches_the_yarn_npz_format():
     sw = tube(24, 4)
     x = ti.Vector.field(3, ti.f32, shape=2 * len(sw.vertices))

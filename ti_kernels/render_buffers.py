@@ -56,3 +56,31 @@ def accumulate_normals_range(verts: ti.template(), indices: ti.template(), n_fac
         normals[i] += fn
         normals[j] += fn
         normals[k] += fn
+
+
+@ti.kernel
+def pack_vertices(verts: ti.template(), normals: ti.template(), colors: ti.template(), n: ti.i32,
+                  # outputs
+                  vbo: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    """GGUI's vertex layout (n, 12) f32 for the first n vertices: position
+    0:3 (m), normal 3:6, texture coordinates 6:8 (unused, 0), colour 8:11,
+    alpha 11 (1): what `scene.mesh` builds from the whole field every call,
+    here only for the vertices drawn (knit.render.Renderer.mesh)."""
+    for i in range(n):
+        p, q, c = verts[i], normals[i], colors[i]
+        for a in ti.static(range(3)):
+            vbo[i, a] = p[a]
+            vbo[i, 3 + a] = q[a]
+            vbo[i, 8 + a] = c[a]
+        vbo[i, 6] = 0.0
+        vbo[i, 7] = 0.0
+        vbo[i, 11] = 1.0
+
+
+@ti.kernel
+def ints_to_array(src: ti.template(), n: ti.i32,
+                  # outputs
+                  dst: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """dst[i] = src[i] for i < n (the index buffer's host copy)."""
+    for i in range(n):
+        dst[i] = src[i]
