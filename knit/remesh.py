@@ -967,10 +967,12 @@ def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None,
     face = -np.ones(len(pts), np.int64)
     bary = np.zeros((len(pts), 3))
     if len(pi):
-        o = np.lexsort((-score, pi))                              # per point, best score first
-        first = np.ones(len(o), bool)
-        first[1:] = pi[o][1:] != pi[o][:-1]
-        top = o[first]
+        # per point (pi is non-decreasing: _expand keeps the points' order) its best
+        # score, and the first candidate that reaches it (a stable sort's pick)
+        seg = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
+        best = np.maximum.reduceat(score, seg)
+        at = np.flatnonzero(score == np.repeat(best, np.diff(np.r_[seg, len(pi)])))
+        top = at[np.r_[True, pi[at][1:] != pi[at][:-1]]]
         hit = score[top] >= -1e-12
         face[pi[top[hit]]] = fi[top[hit]]
         bary[pi[top[hit]]] = np.clip(w[top[hit]], 0.0, None)
