@@ -335,6 +335,29 @@ class HybridLayers:
                             self.x_goal, s.frame_dt, DRIFT_CARRY, p.a1, p.b1, p.ra, p.rb, p.n,
                             sim.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
 
+    def warm_up(self):
+        """Compile the kernels of a hybrid frame now, each called once with
+        nothing to do (zero particles: no field changes). On the CPU even a
+        kernel in Taichi's offline cache is compiled again by LLVM when first
+        launched in a process (0.1-0.5 s each); without this the live demo
+        paused about 1 s at its first hybrid frame and again at its first
+        self-colliding one (5-6 s each with a cold cache)."""
+        s, m, p = self.sim, self.sim.model, self.sim.proxy
+        predict_guides(self.order, 0, 0, m.x, p.a0, p.b0, p.a1, p.ra, p.rb, p.move_r, p.move_t,
+                       p.n, GUIDE_BLEND, s.frame_dt, self.x_drift, DRIFT_CARRY, self.x_start,
+                       self.x_goal, m.v, m.v_pred)
+        solve_near_rigid(self.order, 0, 0, m.adj_offset, m.adj_other, m.adj_k, self.ref_len,
+                         self.x_goal, self.cfg.guide_weight, self.cfg.near_rigid_iterations,
+                         m.x, self.x_tmp)
+        finish_floating(self.order, 0, 0, m.inv_mass, self.x_start, self.x_goal, s.frame_dt,
+                        DRIFT_CARRY, p.a1, p.b1, p.ra, p.rb, p.n,
+                        s.scene.simulation.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
+        vertex_residual(self.order, 0, 0, 0, m.x, m.adj_offset, m.adj_other, m.adj_k,
+                        self.ref_len, self.vres)
+        sample_dynamic_data(m.x, 0, self.vadj_offset, self.vadj_nbr, p.a1, p.b1, p.ra, p.rb,
+                            p.n, 0.0, self.dyn_G, self.dyn_D, self.dyn_D2)
+        s.warm_up_substeps()
+
     def after_frame(self):
         """Online dynamic data, promotions, and the periodic re-division."""
         self.sample(1.0 / max(self.cfg.window, 1))

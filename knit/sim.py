@@ -544,6 +544,28 @@ class KnitSim:
                             m.x, m.v, m.a, m.v_pred)
             s += steps
 
+    def warm_up_substeps(self):
+        """`hybrid_substeps` compiled for the loop this frame would take (flag
+        or list, serial or not), with and without self-collision, for the
+        unrolled launch and the single remainder one; called with n = 0, so
+        nothing moves (HybridLayers.warm_up)."""
+        m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
+        use_list = h.n_active < max(LIST_SHARE * m.particle_count, SERIAL_BELOW)
+        serial = use_list and h.n_active < SERIAL_BELOW
+        steps = {UNROLL} | ({1} if self.substeps % UNROLL else set())
+        sc = h.sc if h.sc is not None else self._no_pairs()     # as _hybrid_substeps passes them
+        for collide in {False, h.sc is not None}:
+            for k in sorted(steps):
+                hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+                                h.floating, 0, h.x_start, h.x_goal,
+                                self.gravity, mat.damping, self.dt, 1.0,
+                                self.plane0, self.plane1, self.plane_v, sim.collision_margin,
+                                mat.friction, 0, 1.0 / self.substeps, k,
+                                collide, sc.pair_count, sc.pair_other, h.sc_thickness,
+                                self.scene.layers.self_collision_stiffness,
+                                h.active_ids, use_list, serial,
+                                m.x, m.v, m.a, m.v_pred)
+
     def _no_pairs(self):
         """Stand-in pair lists when self-collision is off (never read: the
         kernel's self_collide flag is static)."""

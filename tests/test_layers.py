@@ -382,3 +382,20 @@ def test_fast_motion_promotes_failing_floating_vertices_and_demotes_them_after(t
         sim.step()
     assert sim.layers.promoted_count == 0
     np.testing.assert_array_equal(sim.layers.labels, sim.layers.base_labels)
+
+
+def test_warm_up_compiles_the_hybrid_kernels_without_touching_a_field(ti_cpu):
+    """HybridLayers.warm_up (run before the live window) launches every kernel
+    of a hybrid frame with nothing to do: every field of the model and of the
+    layers is bit for bit what it was."""
+    sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=4)
+    for _ in range(2):
+        sim.step()
+    h, m = sim.layers, sim.model
+    fields = [m.x, m.v, m.a, m.v_pred, h.x_start, h.x_goal, h.x_drift, h.x_tmp, h.dyn_G, h.dyn_D,
+              h.dyn_D2, h.vres, h.ref_len]
+    before = [f.to_numpy() for f in fields]
+    assert np.abs(before[1]).max() > 0                     # moving: a write would show
+    h.warm_up()
+    for f, b in zip(fields, before):
+        np.testing.assert_array_equal(f.to_numpy(), b)
