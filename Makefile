@@ -9,8 +9,11 @@ PYTHON  ?= $(shell for p in python3.12 python3.11 python3; do \
 
 .PHONY: demo test setup system-deps bench clean
 
+# the live window at a 33 ms simulation budget (the proportions and remeshing
+# chosen to fit it, README "Frame budget"); `python main.py demo` runs the
+# scene's own proportions on the loop lattice, about 3 frames/s on 2 cores
 demo: setup
-	$(PY) main.py demo
+	$(PY) main.py demo --remesh --budget-ms 33
 
 test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile tests

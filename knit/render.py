@@ -162,8 +162,13 @@ class Renderer:
 
     @property
     def surface_layer(self) -> int:
-        """0: the inner particle layer (under the yarn), 1: the outer one."""
-        return 1 if self.view in ("surface", "layers") else 0
+        """0: the inner particle layer (under the yarn), 1: the outer one: in the
+        surface views, and in the yarn views while the level of detail draws no
+        loop (all under a pixel wide), where the fabric's outer face is what
+        shows (the inner one lets the body's shoulders speck through it)."""
+        if self.view in ("surface", "layers"):
+            return 1
+        return 1 if self.yarn is not None and self.yarn._levels_set and self.yarn.n_draw == 0 else 0
 
     def update(self, body_vertices: np.ndarray, particles_x, camera_pos=None):
         """Fill the buffers: body from numpy skinning, garment surface and yarn

@@ -50,7 +50,7 @@ def test_yarn_view_draws_tubes_over_the_surface(ti_cpu):
     from knit.session import Session
     from knit.yarn import MIN_YARN_PX
     scene = load_scene(ASSETS / "scenes" / "preview.toml")
-    imgs = {}
+    imgs, far = {}, {}
     for view in ("surface", "both"):
         s = Session(scene, "walk", size=(320, 240), show_window=False, view=view)
         s.renderer.camera.position(0.0, 1.2, 0.9)
@@ -60,13 +60,17 @@ def test_yarn_view_draws_tubes_over_the_surface(ti_cpu):
             assert s.yarn.triangle_count > 0 and s.yarn.n_draw > 0
             f = s.renderer.focal_px
             assert f == pytest.approx(240 / (2 * np.tan(np.radians(scene.render.fov) / 2)))
-            s.renderer.camera.position(*scene.render.camera_position)
-            s.yarn.relevel(tuple(scene.render.camera_position), focal_px=f)
+        s.renderer.camera.position(*scene.render.camera_position)
+        s.render_frame()                        # the far camera: levels chosen again
+        far[view] = s.render_frame().astype(np.int16)
+        if view == "both":
             assert scene.gauge.yarn_diameter * f / 1.9 < MIN_YARN_PX      # nearest loop ~1.9 m
             assert s.yarn.n_draw == 0 and s.yarn.triangle_count == 0
         s.close()
     diff = np.abs(imgs["both"] - imgs["surface"]).sum(axis=2) > 30
     assert diff.mean() > 0.01
+    # no loop drawn: the both view is the surface view (the outer layer), pixel for pixel
+    np.testing.assert_array_equal(far["both"], far["surface"])
 
 
 def test_renderer_mesh_draws_what_ggui_scene_mesh_draws(ti_cpu):
