@@ -104,6 +104,7 @@ def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=Non
                   disable=quiet):
         full.step()
         hyb.step()
+    hyb.layers.warm_up()               # the hybrid frame's kernels compiled before timing
     full.times, hyb.times = StageTimes(), StageTimes()
     t_full, t_hyb = [], []
     for _ in tqdm(range(max(1, frames)), desc="bench layers (full vs hybrid)", unit="frame",

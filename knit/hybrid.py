@@ -343,6 +343,10 @@ class HybridLayers:
         paused about 1 s at its first hybrid frame and again at its first
         self-colliding one (5-6 s each with a cold cache)."""
         s, m, p = self.sim, self.sim.model, self.sim.proxy
+        if self.sc is not None:           # the pair search: its hash tables are its own scratch
+            n0 = self.sc.particle_count
+            self.sc.build_pairs(m.x, self.loose, 0, self.sc_radius, self.rest_x, self.sc_exclude)
+            self.sc.particle_count = n0
         predict_guides(self.order, 0, 0, m.x, p.a0, p.b0, p.a1, p.ra, p.rb, p.move_r, p.move_t,
                        p.n, GUIDE_BLEND, s.frame_dt, self.x_drift, DRIFT_CARRY, self.x_start,
                        self.x_goal, m.v, m.v_pred)

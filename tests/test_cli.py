@@ -155,6 +155,28 @@ def test_ctrl_c_during_an_export_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []        # neither the video nor its temporary
 
 
+def test_bench_layers_times_the_hybrid_against_full_physics_on_the_same_mesh(tmp_path):
+    """bench --suite layers: the record's counts follow the division (physical
+    particles = both layers of the tight and loose vertices, proportions within
+    2 %), and the hybrid's stage means add up to about its median frame: the
+    kernels are compiled before the timed frames (HybridLayers.warm_up), so no
+    compile lands in a mean."""
+    r = run("bench", "--suite", "layers", "--scene", PREVIEW, "--frames", "6", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    b = json.loads((tmp_path / "bench_layers.json").read_text())
+    full, hyb = b["full"], b["hybrid"]
+    c = hyb["layers"]
+    assert c["tight"] + c["floating"] + c["loose"] == b["vertices"]
+    for share, name in zip(b["ratios"], ("tight", "floating", "loose")):
+        assert abs(c[name] / b["vertices"] - share) <= 0.02
+    assert hyb["physical_particles"] == 2 * (c["tight"] + c["loose"])
+    assert full["particles"] == hyb["particles"] == 2 * b["vertices"]
+    assert hyb["substeps"] >= full["substeps"]          # self-collision only stiffens the bound
+    stages = sum(hyb["stages_ms"].values())
+    assert 0.5 * hyb["ms_per_frame"] < stages < 1.5 * hyb["ms_per_frame"]
+    assert b["ratio_hybrid_over_full"] > 0
+
+
 def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
     r = run("bench", "--suite", "core", "--scene", PREVIEW, "--frames", "3", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr

@@ -392,10 +392,13 @@ def test_warm_up_compiles_the_hybrid_kernels_without_touching_a_field(ti_cpu):
     for _ in range(2):
         sim.step()
     h, m = sim.layers, sim.model
+    assert h.sc is not None and h.n_loose > 0
     fields = [m.x, m.v, m.a, m.v_pred, h.x_start, h.x_goal, h.x_drift, h.x_tmp, h.dyn_G, h.dyn_D,
-              h.dyn_D2, h.vres, h.ref_len]
+              h.dyn_D2, h.vres, h.ref_len, h.sc.pair_count, h.sc.pair_other]
+    n_pairs = h.sc.particle_count
     before = [f.to_numpy() for f in fields]
     assert np.abs(before[1]).max() > 0                     # moving: a write would show
     h.warm_up()
     for f, b in zip(fields, before):
         np.testing.assert_array_equal(f.to_numpy(), b)
+    assert h.sc.particle_count == n_pairs
