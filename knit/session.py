@@ -179,8 +179,7 @@ class Session:
         With `screenshot`, the last frame drawn is saved there as PNG; with
         `log_json`, the per-frame record is written there on exit."""
         from knit.demo_ui import LiveDemo
-        if self.sim.layers is not None:       # no compile pause when the layers take over
-            self.sim.layers.warm_up()
+        self.sim.warm_up()                    # no compile pause in the first frames
         demo = LiveDemo(self, view=view or self.paint_view or self.renderer.view, log_json=log_json,
                         screenshot=screenshot)
         demo.run(max_frames)

@@ -544,6 +544,28 @@ class KnitSim:
                             m.x, m.v, m.a, m.v_pred)
             s += steps
 
+    def _launch_steps(self) -> list:
+        """The substeps per launch a frame uses: UNROLL, and 1 for the remainder."""
+        return sorted({UNROLL} | ({1} if self.substeps % UNROLL else set()))
+
+    def warm_up(self):
+        """Compile a frame's kernels before the first frame, each called with no
+        particle (nothing moves): the contact generation and the full-physics
+        substeps, then the hybrid's (HybridLayers.warm_up). A window then opens
+        without its first frames pausing (on the CPU a cached kernel is still
+        compiled by LLVM when a process first runs it)."""
+        m, p, mat, sim = self.model, self.proxy, self.scene.material, self.scene.simulation
+        select_contacts(m.x, m.v, 0, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb, p.move_r, p.move_t,
+                        p.bound, p.n, sim.collision_margin, self.frame_dt,
+                        self.plane0, self.plane1, self.plane_v)
+        for k in self._launch_steps():
+            garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+                             0, self.gravity, mat.damping, self.dt, 1.0,
+                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,
+                             mat.friction, 0, 1.0 / self.substeps, k, m.x, m.v, m.a, m.v_pred)
+        if self.layers is not None:
+            self.layers.warm_up()
+
     def warm_up_substeps(self):
         """`hybrid_substeps` compiled for the loop this frame would take (flag
         or list, serial or not), with and without self-collision, for the
@@ -552,10 +574,9 @@ class KnitSim:
         m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
         use_list = h.n_active < max(LIST_SHARE * m.particle_count, SERIAL_BELOW)
         serial = use_list and h.n_active < SERIAL_BELOW
-        steps = {UNROLL} | ({1} if self.substeps % UNROLL else set())
         sc = h.sc if h.sc is not None else self._no_pairs()     # as _hybrid_substeps passes them
         for collide in {False, h.sc is not None}:
-            for k in sorted(steps):
+            for k in self._launch_steps():
                 hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
                                 h.floating, 0, h.x_start, h.x_goal,
                                 self.gravity, mat.damping, self.dt, 1.0,

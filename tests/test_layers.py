@@ -384,10 +384,10 @@ def test_fast_motion_promotes_failing_floating_vertices_and_demotes_them_after(t
     np.testing.assert_array_equal(sim.layers.labels, sim.layers.base_labels)
 
 
-def test_warm_up_compiles_the_hybrid_kernels_without_touching_a_field(ti_cpu):
-    """HybridLayers.warm_up (run before the live window) launches every kernel
-    of a hybrid frame with nothing to do: every field of the model and of the
-    layers is bit for bit what it was."""
+def test_warm_up_compiles_the_frame_kernels_without_touching_a_field(ti_cpu):
+    """KnitSim.warm_up (run before the live window) launches every kernel of a
+    frame, full physics' and the hybrid's, with nothing to do: every field of
+    the model, the contacts and the layers is bit for bit what it was."""
     sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=4)
     for _ in range(2):
         sim.step()
@@ -396,9 +396,11 @@ def test_warm_up_compiles_the_hybrid_kernels_without_touching_a_field(ti_cpu):
     fields = [m.x, m.v, m.a, m.v_pred, h.x_start, h.x_goal, h.x_drift, h.x_tmp, h.dyn_G, h.dyn_D,
               h.dyn_D2, h.vres, h.ref_len, h.sc.pair_count, h.sc.pair_other]
     n_pairs = h.sc.particle_count
+    fields += [sim.plane0, sim.plane1, sim.plane_v]
     before = [f.to_numpy() for f in fields]
     assert np.abs(before[1]).max() > 0                     # moving: a write would show
-    h.warm_up()
+    sim.warm_up()                                          # full physics' kernels, then the layers'
+    assert sim.layers is h
     for f, b in zip(fields, before):
         np.testing.assert_array_equal(f.to_numpy(), b)
     assert h.sc.particle_count == n_pairs
