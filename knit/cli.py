@@ -325,6 +325,7 @@ def cmd_export(args, default_out: str) -> int:
                       remesh=scene.remesh.enabled)
     if front is not None:
         session.start_budget(front, args.budget_ms, log=tqdm.write)
+    session.sim.warm_up()          # compiled now: the per-frame figures hold no compile
     t0 = time.perf_counter()
     try:
         with FrameWriter(out, fps, size) as writer:
