@@ -637,7 +637,7 @@ class ViewPainter:
             self._set_garment_colors(col)
         self._lights()
         s = r.scene
-        nb, nf = 3 * self.n_body_faces, 3 * r.n_prefix_faces
+        nb, nf = 3 * self.n_body_faces, r.surface_index_count
         if view in ("surface", "layers"):
             r.mesh(nf)
         elif view == "body":

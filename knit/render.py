@@ -161,6 +161,17 @@ class Renderer:
         self.set_surface_faces(np.ones(len(faces), bool))
 
     @property
+    def surface_index_count(self) -> int:
+        """Indices of the body's and the current garment's triangles: the
+        prefix without the placeholders past an adaptive mesh's faces."""
+        return 3 * (len(self.body_faces) + len(self.garment_faces))
+
+    @property
+    def surface_vertex_count(self) -> int:
+        """Vertices of the body and of the current garment mesh."""
+        return self.n_body + self.garment_vertices
+
+    @property
     def surface_layer(self) -> int:
         """0: the inner particle layer (under the yarn), 1: the outer one: in the
         surface views, and in the yarn views while the level of detail draws no
@@ -179,7 +190,8 @@ class Renderer:
         rb.copy_positions(particles_x, self.surface_layer * Vg, Vg, self.n_body, self.verts)
         n = self.n_body + self.n_garment
         rb.clear_normals(n, self.normals)
-        rb.accumulate_normals_range(self.verts, self.indices, self.n_prefix_faces, self.normals)
+        rb.accumulate_normals_range(self.verts, self.indices, self.surface_index_count // 3,
+                                    self.normals)
         rb.normalize_normals(n, self.normals)
         self.changed()
         if self.yarn is not None:
@@ -201,19 +213,19 @@ class Renderer:
     def draw(self):
         """Draw one frame into the canvas, in one mesh call."""
         self.lights()
-        if self.yarn is not None:
+        if self.yarn is not None and self.yarn.triangle_count > 0:
             self.mesh(self.yarn.index_count, vertex_count=self.yarn.vertex_count)
-        else:
-            self.mesh(3 * self.n_prefix_faces)
+        else:                                  # no tube: the used prefix alone
+            self.mesh(self.surface_index_count)
         self.canvas.scene(self.scene)
 
     def mesh(self, index_count: int, index_offset: int = 0, vertex_count: int | None = None,
              color=None, wireframe: bool = False):
         """One mesh call on these buffers: triangles index_offset/3 .. (index_offset
         + index_count)/3 of `indices` over the first vertex_count vertices
-        (default: body and surface); per-vertex colours, or one `color`
+        (default: body and the current garment); per-vertex colours, or one `color`
         (r, g, b). Packs what changed since the last call (module docstring)."""
-        nv = self.n_body + self.n_garment if vertex_count is None else int(vertex_count)
+        nv = self.surface_vertex_count if vertex_count is None else int(vertex_count)
         ni = int(index_offset) + int(index_count)
         yv = (-1, -1) if self.yarn is None else (self.yarn.version, self.yarn.index_version)
         key = (self._version, yv[0])
