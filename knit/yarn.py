@@ -225,6 +225,8 @@ class YarnGeometry:
         if x_field is not None:
             self._x = x_field
             self.compute_points(x_field)
+        elif self._points_stale:                   # skipped while no loop was drawn
+            self.compute_points(self._x)
         centres = normals = None
         if camera_pos is not None:
             tk.loop_centres(self.bp, self._x, self.bp_tri, self.bp_bary, self.n_vertices,

@@ -549,6 +549,11 @@ def test_yarn_levels_follow_the_tube_width_on_screen():
     x.from_numpy(x.to_numpy() + shift)
     yg.update(x, camera_pos=cam, focal_px=1e-3 * f)
     np.testing.assert_allclose(yg.bonding_points_numpy(), bp0 + shift, atol=1e-6)
+    x.from_numpy(x.to_numpy() + shift)                     # again, and choose levels from them
+    yg.update(x, camera_pos=cam, focal_px=1e-3 * f)        # (nothing drawn: points skipped)
+    yg.relevel(cam + 2 * shift, focal_px=8.0 * f)          # the loops where they are now
+    assert (yg.level_of_loop >= 0).sum() == facing.sum()
+    np.testing.assert_allclose(yg.bonding_points_numpy(), bp0 + 2 * shift, atol=1e-6)
 
 
 def test_points_numpy_matches_the_yarn_npz_format():
