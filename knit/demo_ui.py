@@ -635,7 +635,7 @@ class ViewPainter:
             else:
                 col = _layer_colors()[np.clip(np.asarray(lv, np.int64), 0, 2)]
             self._set_garment_colors(col)
-        self._lights()
+        r.lights(r.camera.curr_position)
         s = r.scene
         nb, nf = 3 * self.n_body_faces, r.surface_index_count
         if view in ("surface", "layers"):
@@ -670,14 +670,6 @@ class ViewPainter:
             s.mesh(v, indices=f, normals=n, per_vertex_color=c, two_sided=True)
             r.mesh(nf - nb, index_offset=nb, color=(0.1, 0.1, 0.1), wireframe=True)
         r.canvas.scene(s)
-
-    def _lights(self):
-        r = self.r
-        r.canvas.set_background_color(tuple(r.cfg.background))
-        r.scene.set_camera(r.camera)
-        r.scene.ambient_light((0.35, 0.35, 0.38))
-        cp = np.asarray(r.camera.curr_position, np.float64)
-        r.scene.point_light(pos=tuple(cp + np.array([1.5, 2.0, 0.5])), color=(0.8, 0.8, 0.8))
 
     def adaptive_mesh(self) -> LessonMesh:
         """The lesson's adaptive mesh, built on first use (seconds: a terminal

@@ -223,10 +223,13 @@ class HybridLayers:
         var = np.maximum(self.dyn_D2.to_numpy()[:V] - Dm * Dm, 0.0)
         return G.astype(np.float64), Dm + np.sqrt(var)
 
-    def sample(self, rate: float):
+    def sample(self, rate: float, V: int | None = None):
+        """One frame into the dynamic data's moving averages (the first V
+        vertices; default all)."""
         s, p = self.sim, self.sim.proxy
-        sample_dynamic_data(s.model.x, self.V, self.vadj_offset, self.vadj_nbr, p.a1, p.b1,
-                            p.ra, p.rb, p.n, rate, self.dyn_G, self.dyn_D, self.dyn_D2)
+        sample_dynamic_data(s.model.x, self.V if V is None else V, self.vadj_offset,
+                            self.vadj_nbr, p.a1, p.b1, p.ra, p.rb, p.n, rate,
+                            self.dyn_G, self.dyn_D, self.dyn_D2)
 
     def sigma(self) -> np.ndarray:
         G, D = self.dynamic_data()
@@ -254,9 +257,7 @@ class HybridLayers:
         if not (self.promote and self.n_float):
             expired = (self.promoted_until > 0) & (self.promoted_until <= self.sim.frame)
         else:
-            m = self.sim.model
-            vertex_residual(self.order, self.n_phys, self.n_float, self.V, m.x, m.adj_offset,
-                            m.adj_other, m.adj_k, self.ref_len, self.vres)
+            self._vertex_residual(self.n_phys, self.n_float, self.V)
             hot = self.vres.to_numpy()[:self.V] > PROMOTE_RESIDUAL
             expired = (self.promoted_until > 0) & (self.promoted_until <= self.sim.frame)
             if hot.any():
@@ -316,24 +317,40 @@ class HybridLayers:
 
     # ---- per frame (called by KnitSim.step)
     def begin_frame(self):
-        s, p = self.sim, self.sim.proxy
         if self.self_colliding:
-            self.sc.build_pairs(s.model.x, self.loose, s.model.particle_count, self.sc_radius,
-                                self.rest_x, self.sc_exclude)
-        predict_guides(self.order, self.n_phys, self.n_float, s.model.x, p.a0, p.b0, p.a1, p.ra,
-                       p.rb, p.move_r, p.move_t, p.n, GUIDE_BLEND, s.frame_dt, self.x_drift,
-                       DRIFT_CARRY, self.x_start,
-                       self.x_goal, s.model.v, s.model.v_pred)
+            self._find_pairs(self.sim.model.particle_count)
+        self._predict(self.n_phys, self.n_float)
 
     def end_frame(self):
-        s, m, p, sim = self.sim, self.sim.model, self.sim.proxy, self.sim.scene.simulation
         if self.n_float:
-            solve_near_rigid(self.order, self.n_phys, self.n_float, m.adj_offset, m.adj_other,
-                             m.adj_k, self.ref_len, self.x_goal, self.cfg.guide_weight,
-                             self.cfg.near_rigid_iterations, m.x, self.x_tmp)
-            finish_floating(self.order, self.n_phys, self.n_float, m.inv_mass, self.x_start,
-                            self.x_goal, s.frame_dt, DRIFT_CARRY, p.a1, p.b1, p.ra, p.rb, p.n,
-                            sim.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
+            self._place_floating(self.n_phys, self.n_float)
+
+    # the frame's kernels, for n_phys physical then n_float floating particles of
+    # `order` (warm_up launches each with none)
+    def _find_pairs(self, n: int):
+        self.sc.build_pairs(self.sim.model.x, self.loose, n, self.sc_radius, self.rest_x,
+                            self.sc_exclude)
+
+    def _predict(self, n_phys: int, n_float: int):
+        s, m, p = self.sim, self.sim.model, self.sim.proxy
+        predict_guides(self.order, n_phys, n_float, m.x, p.a0, p.b0, p.a1, p.ra, p.rb,
+                       p.move_r, p.move_t, p.n, GUIDE_BLEND, s.frame_dt, self.x_drift,
+                       DRIFT_CARRY, self.x_start, self.x_goal, m.v, m.v_pred)
+
+    def _place_floating(self, n_phys: int, n_float: int):
+        """The near-rigid solve, then body collision and the frame's velocity."""
+        s, m, p = self.sim, self.sim.model, self.sim.proxy
+        solve_near_rigid(self.order, n_phys, n_float, m.adj_offset, m.adj_other, m.adj_k,
+                         self.ref_len, self.x_goal, self.cfg.guide_weight,
+                         self.cfg.near_rigid_iterations, m.x, self.x_tmp)
+        finish_floating(self.order, n_phys, n_float, m.inv_mass, self.x_start, self.x_goal,
+                        s.frame_dt, DRIFT_CARRY, p.a1, p.b1, p.ra, p.rb, p.n,
+                        s.scene.simulation.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
+
+    def _vertex_residual(self, n_phys: int, n_float: int, V: int):
+        m = self.sim.model
+        vertex_residual(self.order, n_phys, n_float, V, m.x, m.adj_offset, m.adj_other,
+                        m.adj_k, self.ref_len, self.vres)
 
     def warm_up(self):
         """Compile the kernels of a hybrid frame now, each called once with
@@ -342,25 +359,15 @@ class HybridLayers:
         launched in a process (0.1-0.5 s each); without this the live demo
         paused about 1 s at its first hybrid frame and again at its first
         self-colliding one (5-6 s each with a cold cache)."""
-        s, m, p = self.sim, self.sim.model, self.sim.proxy
         if self.sc is not None:           # the pair search: its hash tables are its own scratch
             n0 = self.sc.particle_count
-            self.sc.build_pairs(m.x, self.loose, 0, self.sc_radius, self.rest_x, self.sc_exclude)
+            self._find_pairs(0)
             self.sc.particle_count = n0
-        predict_guides(self.order, 0, 0, m.x, p.a0, p.b0, p.a1, p.ra, p.rb, p.move_r, p.move_t,
-                       p.n, GUIDE_BLEND, s.frame_dt, self.x_drift, DRIFT_CARRY, self.x_start,
-                       self.x_goal, m.v, m.v_pred)
-        solve_near_rigid(self.order, 0, 0, m.adj_offset, m.adj_other, m.adj_k, self.ref_len,
-                         self.x_goal, self.cfg.guide_weight, self.cfg.near_rigid_iterations,
-                         m.x, self.x_tmp)
-        finish_floating(self.order, 0, 0, m.inv_mass, self.x_start, self.x_goal, s.frame_dt,
-                        DRIFT_CARRY, p.a1, p.b1, p.ra, p.rb, p.n,
-                        s.scene.simulation.collision_margin, m.x, m.v, m.v_pred, self.x_drift)
-        vertex_residual(self.order, 0, 0, 0, m.x, m.adj_offset, m.adj_other, m.adj_k,
-                        self.ref_len, self.vres)
-        sample_dynamic_data(m.x, 0, self.vadj_offset, self.vadj_nbr, p.a1, p.b1, p.ra, p.rb,
-                            p.n, 0.0, self.dyn_G, self.dyn_D, self.dyn_D2)
-        s.warm_up_substeps()
+        self._predict(0, 0)
+        self._place_floating(0, 0)
+        self._vertex_residual(0, 0, 0)
+        self.sample(0.0, V=0)
+        self.sim.warm_up_substeps()
 
     def after_frame(self):
         """Online dynamic data, promotions, and the periodic re-division."""

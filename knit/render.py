@@ -26,6 +26,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from taichi.ui.utils import get_field_info
 
 from knit.config import Render
 from ti_kernels import render_buffers as rb
@@ -90,10 +91,7 @@ class Renderer:
         self._body_field = ti.Vector.field(3, ti.f32, shape=n_body)           # m, skinned body
         self._color_staging = ti.Vector.field(3, ti.f32, shape=n)
         self._version = self._index_version = 0       # bumped when the buffers change
-        self._vbo_key, self._vbo_rows = None, 0         # what the packed rows hold
-        self._idx_key, self._idx_rows = None, 0
-        self._vbo = np.zeros((self.verts.shape[0], 12), np.float32)   # GGUI's vertex layout
-        self._idx = np.zeros(self.indices.shape[0], np.int32)         # host copy of indices
+        self._host_buffers()
         self.set_garment_colors(garment_colors)
         self.set_surface_faces(np.ones(len(garment_faces), bool))
         self.window = ti.ui.Window(title, self.size, show_window=show_window, vsync=show_window)
@@ -139,9 +137,16 @@ class Renderer:
         full = self.colors.to_numpy()
         full[:n] = col
         self.colors.from_numpy(full)
+        self._host_buffers()
+        self.set_surface_faces(np.ones(len(self.garment_faces), bool))
+
+    def _host_buffers(self):
+        """What `mesh` hands to GGUI, sized for the fields: the vertex buffer in
+        GGUI's layout (V, 12) f32 and a host copy of the indices (I,) i32."""
         self._vbo = np.zeros((self.verts.shape[0], 12), np.float32)
         self._idx = np.zeros(self.indices.shape[0], np.int32)
-        self.set_surface_faces(np.ones(len(self.garment_faces), bool))
+        self._vbo_key, self._vbo_rows = None, 0     # which buffers' version the rows hold
+        self._idx_key, self._idx_rows = None, 0
 
     def changed(self, indices: bool = False):
         """Say that the buffers were written (colours, positions; with
@@ -202,12 +207,13 @@ class Renderer:
                 gf = self.garment_faces - self.n_body
                 self.set_surface_faces(~cov[gf].all(axis=1))
 
-    def lights(self):
-        """Background, camera and lights of a frame (before its mesh calls)."""
+    def lights(self, eye=None):
+        """Background, camera and lights of a frame (before its mesh calls); the
+        point light sits off `eye` (default the scene's camera position)."""
         self.canvas.set_background_color(tuple(self.cfg.background))
         self.scene.set_camera(self.camera)
         self.scene.ambient_light((0.35, 0.35, 0.38))
-        cp = np.asarray(self.cfg.camera_position)
+        cp = np.asarray(self.cfg.camera_position if eye is None else eye, np.float64)
         self.scene.point_light(pos=tuple(cp + np.array([1.5, 2.0, 0.5])), color=(0.8, 0.8, 0.8))
 
     def draw(self):
@@ -240,7 +246,6 @@ class Renderer:
         if ni > self._idx_rows:
             rb.ints_to_array(self.indices, ni, self._idx)
             self._idx_rows = ni
-        from taichi.ui.utils import get_field_info
         self.scene.scene.mesh(get_field_info(self._vbo[:nv]), color is None,
                               get_field_info(self._idx[:ni]),
                               tuple(color) if color is not None else (0.5, 0.5, 0.5),

@@ -496,14 +496,12 @@ class KnitSim:
     def substep_all(self, hybrid: bool | None = None) -> float:
         """All substeps of one frame, UNROLL per launch; returns the seconds of
         its contact generation (the `collision` stage)."""
-        m, p, mat, sim = self.model, self.proxy, self.scene.material, self.scene.simulation
+        m, mat = self.model, self.scene.material
         if m.a_source != (self.gravity, mat.damping):
             self.integrator.refresh_accelerations(m, self.gravity, mat.damping)
         decay = math.exp(-mat.air_damping * self.dt)
         t0 = time.perf_counter()
-        select_contacts(m.x, m.v, m.particle_count, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb,
-                        p.move_r, p.move_t, p.bound, p.n, sim.collision_margin, self.frame_dt,
-                        self.plane0, self.plane1, self.plane_v)
+        self._contacts(m.particle_count)
         ti.sync()
         t_contacts = time.perf_counter() - t0
         if hybrid is None:
@@ -511,81 +509,94 @@ class KnitSim:
         if hybrid:
             self._hybrid_substeps(decay)
             return t_contacts
-        s = 0
-        while s < self.substeps:
-            steps = UNROLL if self.substeps - s >= UNROLL else 1
-            garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
-                             m.particle_count, self.gravity, mat.damping, self.dt, decay,
-                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,
-                             mat.friction, s, 1.0 / self.substeps, steps,
-                             m.x, m.v, m.a, m.v_pred)
-            s += steps
+        self._run_substeps(self._full_launch(m.particle_count, decay))
         return t_contacts
 
     def _hybrid_substeps(self, decay: float):
         """The physical layers' substeps; the floating layer slides to its guides."""
-        m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
+        h = self.layers
         h.begin_frame()
-        sc = h.sc if h.sc is not None else self._no_pairs()
-        use_list = h.n_active < max(LIST_SHARE * m.particle_count, SERIAL_BELOW)
-        n = h.n_active if use_list else m.particle_count
-        serial = use_list and n < SERIAL_BELOW
+        use_list, serial, n = self._hybrid_loop()
+        self._run_substeps(self._hybrid_launch(n, decay, h.self_colliding, use_list, serial))
+
+    # ---- the substep kernels' launches (warm_up launches each with no particle)
+    def _run_substeps(self, launch):
+        """launch(s0, steps) over the frame's substeps, UNROLL per launch."""
         s = 0
         while s < self.substeps:
             steps = UNROLL if self.substeps - s >= UNROLL else 1
+            launch(s, steps)
+            s += steps
+
+    def _launch_steps(self) -> list:
+        """The substeps per launch `_run_substeps` uses: UNROLL, and 1 for the remainder."""
+        return sorted({UNROLL} | ({1} if self.substeps % UNROLL else set()))
+
+    def _contacts(self, n: int):
+        m, p, sim = self.model, self.proxy, self.scene.simulation
+        select_contacts(m.x, m.v, n, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb, p.move_r, p.move_t,
+                        p.bound, p.n, sim.collision_margin, self.frame_dt,
+                        self.plane0, self.plane1, self.plane_v)
+
+    def _full_launch(self, n: int, decay: float):
+        m, mat, sim = self.model, self.scene.material, self.scene.simulation
+
+        def launch(s0, steps):
+            garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+                             n, self.gravity, mat.damping, self.dt, decay,
+                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,
+                             mat.friction, s0, 1.0 / self.substeps, steps,
+                             m.x, m.v, m.a, m.v_pred)
+        return launch
+
+    def _hybrid_loop(self) -> tuple[bool, bool, int]:
+        """(use_list, serial, n): the hybrid substeps' loop, over the active list
+        or by the flag, on the calling thread or not (LIST_SHARE, SERIAL_BELOW),
+        and how many particles it visits."""
+        m, h = self.model, self.layers
+        use_list = h.n_active < max(LIST_SHARE * m.particle_count, SERIAL_BELOW)
+        n = h.n_active if use_list else m.particle_count
+        return use_list, use_list and n < SERIAL_BELOW, n
+
+    def _hybrid_launch(self, n: int, decay: float, collide: bool, use_list: bool, serial: bool):
+        m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
+        sc = h.sc if h.sc is not None else self._no_pairs()
+
+        def launch(s0, steps):
             hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
                             h.floating, n, h.x_start, h.x_goal,
                             self.gravity, mat.damping, self.dt, decay,
                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,
-                            mat.friction, s, 1.0 / self.substeps, steps,
-                            h.self_colliding, sc.pair_count, sc.pair_other, h.sc_thickness,
+                            mat.friction, s0, 1.0 / self.substeps, steps,
+                            collide, sc.pair_count, sc.pair_other, h.sc_thickness,
                             self.scene.layers.self_collision_stiffness,
                             h.active_ids, use_list, serial,
                             m.x, m.v, m.a, m.v_pred)
-            s += steps
-
-    def _launch_steps(self) -> list:
-        """The substeps per launch a frame uses: UNROLL, and 1 for the remainder."""
-        return sorted({UNROLL} | ({1} if self.substeps % UNROLL else set()))
+        return launch
 
     def warm_up(self):
-        """Compile a frame's kernels before the first frame, each called with no
-        particle (nothing moves): the contact generation and the full-physics
-        substeps, then the hybrid's (HybridLayers.warm_up). A window then opens
-        without its first frames pausing (on the CPU a cached kernel is still
-        compiled by LLVM when a process first runs it)."""
-        m, p, mat, sim = self.model, self.proxy, self.scene.material, self.scene.simulation
-        select_contacts(m.x, m.v, 0, p.a0, p.b0, p.a1, p.b1, p.ra, p.rb, p.move_r, p.move_t,
-                        p.bound, p.n, sim.collision_margin, self.frame_dt,
-                        self.plane0, self.plane1, self.plane_v)
+        """Compile a frame's kernels before the first frame, each launched with
+        no particle (nothing moves): the contact generation and the
+        full-physics substeps, then the hybrid's (HybridLayers.warm_up). A
+        window then opens without its first frames pausing (on the CPU a
+        cached kernel is still compiled by LLVM when a process first runs it)."""
+        self._contacts(0)
+        launch = self._full_launch(0, 1.0)
         for k in self._launch_steps():
-            garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
-                             0, self.gravity, mat.damping, self.dt, 1.0,
-                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,
-                             mat.friction, 0, 1.0 / self.substeps, k, m.x, m.v, m.a, m.v_pred)
+            launch(0, k)
         if self.layers is not None:
             self.layers.warm_up()
 
     def warm_up_substeps(self):
         """`hybrid_substeps` compiled for the loop this frame would take (flag
         or list, serial or not), with and without self-collision, for the
-        unrolled launch and the single remainder one; called with n = 0, so
+        unrolled launch and the single remainder one; launched with n = 0, so
         nothing moves (HybridLayers.warm_up)."""
-        m, mat, sim, h = self.model, self.scene.material, self.scene.simulation, self.layers
-        use_list = h.n_active < max(LIST_SHARE * m.particle_count, SERIAL_BELOW)
-        serial = use_list and h.n_active < SERIAL_BELOW
-        sc = h.sc if h.sc is not None else self._no_pairs()     # as _hybrid_substeps passes them
-        for collide in {False, h.sc is not None}:
+        use_list, serial, _ = self._hybrid_loop()
+        for collide in {False, self.layers.sc is not None}:
+            launch = self._hybrid_launch(0, 1.0, collide, use_list, serial)
             for k in self._launch_steps():
-                hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
-                                h.floating, 0, h.x_start, h.x_goal,
-                                self.gravity, mat.damping, self.dt, 1.0,
-                                self.plane0, self.plane1, self.plane_v, sim.collision_margin,
-                                mat.friction, 0, 1.0 / self.substeps, k,
-                                collide, sc.pair_count, sc.pair_other, h.sc_thickness,
-                                self.scene.layers.self_collision_stiffness,
-                                h.active_ids, use_list, serial,
-                                m.x, m.v, m.a, m.v_pred)
+                launch(0, k)
 
     def _no_pairs(self):
         """Stand-in pair lists when self-collision is off (never read: the
