@@ -273,8 +273,12 @@ _QP = np.array([[1 - 2 * _QA, _QA, _QA], [_QA, 1 - 2 * _QA, _QA], [_QA, _QA, 1 -
 class GarmentRemesher:
     """Remeshes a garment chart by chart against its uniform reference."""
 
-    def __init__(self, garment: Garment, params: RemeshParams, areal_density: float):
+    def __init__(self, garment: Garment, params: RemeshParams, areal_density: float, *,
+                 scan=rm.scan_grid):
+        """`scan`: every locate's candidate scan (knit.remesh.scan_grid, or its
+        compiled twin ti_kernels.embedding.scan_grid once taichi is up)."""
         self.params = params
+        self.scan = scan
         self.density = areal_density
         self.garment = garment
         self.reference = garment_charts(garment)
@@ -320,7 +324,7 @@ class GarmentRemesher:
         for c, ref, grid, kappa in zip(mesh.charts, self.ref_mesh, self.ref_grid, self.kappa):
             tri = c.u[c.faces]                                          # (f,3,2)
             pts = np.einsum("qk,fkd->fqd", _QP, tri).reshape(-1, 2)
-            face, _ = rm.locate(ref, pts, grid=grid)
+            face, _ = rm.locate(ref, pts, grid=grid, scan=self.scan)
             k = (kappa[face].reshape(len(c.faces), -1) * _QW).sum(axis=1)
             mf = k * 0.5 * rm._cross2(c.u, c.faces) / 3.0
             for j in range(3):
@@ -329,7 +333,7 @@ class GarmentRemesher:
 
     def rest_positions(self, chart_index: int, u: np.ndarray) -> np.ndarray:
         ref = self.ref_mesh[chart_index]
-        face, bary = rm.locate(ref, u, grid=self.ref_grid[chart_index])
+        face, bary = rm.locate(ref, u, grid=self.ref_grid[chart_index], scan=self.scan)
         return rm.interpolate(ref, ref.x, face, bary)
 
     def from_uniform(self, values: np.ndarray) -> np.ndarray:
@@ -380,7 +384,7 @@ class GarmentRemesher:
         for c, R in zip(mesh.charts, Rs):
             cm = rm.RemeshMesh(x[c.vertex], c.u, v[c.vertex], c.faces)
             new, rep = rm.remesh(cm, R, margin=self.params.margin, locked=c.locked,
-                                 min_angle_deg=self.params.min_angle_deg)
+                                 min_angle_deg=self.params.min_angle_deg, scan=self.scan)
             news.append(new)
             reps.append(rep)
         # weld: a kept vertex is the old vertex it came from; a made one is new
@@ -581,18 +585,19 @@ def _face_frames(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def embed(mesh: AdaptiveMesh, x: np.ndarray, chart: np.ndarray, u: np.ndarray,
-          points: np.ndarray | None = None) -> Embedding:
+          points: np.ndarray | None = None, scan=rm.scan_grid) -> Embedding:
     """Locate material points (chart (P,), u (P,2) m) in the mesh (spatial hash
     in material space, knit.remesh.locate). With `points` (P,3), where they are
     now, the offsets make embedded_positions return exactly them (no jump at a
-    remesh); without, they lie on the faces."""
+    remesh); without, they lie on the faces. `scan`: knit.remesh.locate's."""
     chart = np.asarray(chart, np.int64)
     face = np.zeros(len(chart), np.int64)
     bary = np.zeros((len(chart), 3))
     for ci, c in enumerate(mesh.charts):
         sel = np.nonzero(chart == ci)[0]
         if len(sel):
-            face[sel], bary[sel] = rm.locate(rm.RemeshMesh(np.zeros((len(c.u), 3)), c.u, None, c.faces), u[sel])
+            face[sel], bary[sel] = rm.locate(rm.RemeshMesh(np.zeros((len(c.u), 3)), c.u, None, c.faces), u[sel],
+                                              scan=scan)
     emb = Embedding(chart, face, bary, np.zeros((len(chart), 3)))
     if points is not None:
         on = embedded_positions(mesh, x, emb)
@@ -680,17 +685,16 @@ def embed_layer_points(mesh: AdaptiveMesh, x2: np.ndarray, chart: np.ndarray, u:
     new mesh whose particles are x2 (2V,3): (tri (P,3) int64 vertex ids,
     bary (P,3), offset (P,3) m in the face frame) such that layer_points
     returns exactly `points` (P,3), where they are now: no point moves at a
-    remesh (issue 5, part 4); the offset then turns with its face."""
-    emb = embed(mesh, np.zeros((mesh.vertex_count, 3)), chart, u)
+    remesh (issue 5, part 4); the offset then turns with its face. The yarn's
+    359,376 points take the compiled kernels (ti_kernels.embedding: taichi
+    initialised), 0.65 s -> 0.05 s of every remesh."""
+    from ti_kernels import embedding as te
+    emb = embed(mesh, np.zeros((mesh.vertex_count, 3)), chart, u, scan=te.scan_grid)
     tri = np.zeros((len(chart), 3), np.int64)
     for ci, c in enumerate(mesh.charts):
         sel = np.nonzero(emb.chart == ci)[0]
         tri[sel] = c.vertex[c.faces[emb.face[sel]]]
-    V = mesh.vertex_count
-    on = layer_points(x2, V, tri, emb.bary, g)
-    gg = np.asarray(g, np.float64)[:, None, None]
-    q = (1.0 - gg) * np.asarray(x2, np.float64)[tri] + gg * np.asarray(x2, np.float64)[V + tri]
-    offset = np.einsum("pji,pj->pi", _frames_of(q), np.asarray(points, np.float64) - on)
+    offset = te.offsets_of(x2, mesh.vertex_count, tri, emb.bary, g, points)
     return tri, emb.bary, offset
 
 
@@ -800,7 +804,8 @@ def course_frames(remesher: "GarmentRemesher", mesh: AdaptiveMesh):
         P, U = mesh.X[gv], ch.u[ch.faces]                      # (f,3,3), (f,3,2)
         E3 = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]], axis=2)      # (f,3,2)
         E2 = np.stack([U[:, 1] - U[:, 0], U[:, 2] - U[:, 0]], axis=2)      # (f,2,2)
-        face, _ = rm.locate(remesher.ref_mesh[ci], U.mean(axis=1), grid=remesher.ref_grid[ci])
+        face, _ = rm.locate(remesher.ref_mesh[ci], U.mean(axis=1), grid=remesher.ref_grid[ci],
+                            scan=remesher.scan)
         t = np.einsum("fij,fj->fi", E3, np.linalg.solve(E2, remesher.course_dir[ci][face][..., None])[..., 0])
         n = np.cross(E3[..., 0], E3[..., 1])
         area = 0.5 * np.linalg.norm(n, axis=1)
@@ -851,7 +856,7 @@ def build_adaptive_cuboid(remesher: "GarmentRemesher", g: Garment, mesh: Adaptiv
     cosang = np.zeros(len(e))
     for ci, (gv, d, area, _) in enumerate(course_frames(remesher, mesh)):
         ref_face, _ = rm.locate(remesher.ref_mesh[ci], mesh.charts[ci].u[mesh.charts[ci].faces].mean(axis=1),
-                                grid=remesher.ref_grid[ci])
+                                grid=remesher.ref_grid[ci], scan=remesher.scan)
         kf = fit_edge_stiffness(d, area, moduli[ci][ref_face])
         a, bb = gv, np.roll(gv, -1, axis=1)
         idx = np.searchsorted(key, (np.minimum(a, bb) * nv + np.maximum(a, bb)).ravel())

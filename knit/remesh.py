@@ -769,7 +769,7 @@ class RemeshReport:
 
 def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: int = 10,
            max_sweeps: int = 200, locked: np.ndarray | None = None,
-           min_angle_deg: float = 0.0) -> tuple[RemeshMesh, RemeshReport]:
+           min_angle_deg: float = 0.0, scan=None) -> tuple[RemeshMesh, RemeshReport]:
     """Adapt the mesh to the tension field R (V,2,2) 1/m^2 (Narain et al. 2012).
 
     Each pass: split sweeps (each followed by Delaunay flips) until no edge has
@@ -782,7 +782,8 @@ def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: 
     `min_angle_deg` > 0: a collapse may create no triangle with a smaller
     angle in material space, and a last sweep flips edges of the triangles
     still below it where that helps (the metric's Delaunay flips alone leave
-    slivers where the tensor is anisotropic); not a guarantee.
+    slivers where the tensor is anisotropic); not a guarantee. `scan`: the
+    origin map's locates' (`locate`; default scan_grid).
     Returns the new mesh
     and a RemeshReport (counts, the carried tensors, and the origin map)."""
     problems = mesh_problems(mesh)
@@ -835,7 +836,7 @@ def remesh(mesh: RemeshMesh, R: np.ndarray, *, margin: float = 0.2, max_passes: 
         rep.flips += _quality_flips(st, min_sine)
     new = RemeshMesh(st.x, st.u, st.v, st.faces)
     rep.R = st.R
-    _origins(mesh, new, st.src, rep)
+    _origins(mesh, new, st.src, rep, scan or scan_grid)
     return new, rep
 
 
@@ -848,7 +849,7 @@ def _max_F(st: _State) -> float:
     return float(st.metric(e).max()) if len(e) else 0.0
 
 
-def _origins(old: RemeshMesh, new: RemeshMesh, src: np.ndarray, rep: RemeshReport) -> None:
+def _origins(old: RemeshMesh, new: RemeshMesh, src: np.ndarray, rep: RemeshReport, scan) -> None:
     """Fill the report's origin map: kept vertices are themselves, new ones are
     located in the old mesh (on an old edge when a barycentric vanishes)."""
     nv = new.vertex_count
@@ -860,7 +861,7 @@ def _origins(old: RemeshMesh, new: RemeshMesh, src: np.ndarray, rep: RemeshRepor
     w[kept, 0] = 1.0
     made = np.nonzero(~kept)[0]
     if len(made):
-        face, bary = locate(old, new.u[made])
+        face, bary = locate(old, new.u[made], scan=scan)
         corners = old.faces[face]
         tiny = bary < 1e-12
         on_edge = tiny.sum(axis=1) == 1
@@ -876,7 +877,7 @@ def _origins(old: RemeshMesh, new: RemeshMesh, src: np.ndarray, rep: RemeshRepor
         w[made] /= w[made].sum(axis=1, keepdims=True)
     rep.origin_kind, rep.origin_vertices, rep.origin_weights = kind, ids, w
     centroid = new.u[new.faces].mean(axis=1)
-    rep.face_map = locate(old, centroid)[0]
+    rep.face_map = locate(old, centroid, scan=scan)[0]
 
 
 # ---------------------------------------------------------------- embedding
@@ -944,21 +945,13 @@ class FaceGrid:
         return self._centroids
 
 
-def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None,
-           grid: FaceGrid | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Containing face and barycentrics of material-space points (P,2) m.
-
-    Faces are binned into a uniform hash grid over material space by their
-    bounding boxes (cell: default the root of the mean face area; `grid`: one
-    built before for this mesh, FaceGrid), each point tests only the faces of
-    its cell, so the cost is about O(P + F). A point in no face (outside the
-    mesh) gets the nearest face among those of the 8 nearest face centroids,
-    with the barycentrics of the nearest point on it (clamped: all >= 0).
-    Returns face (P,) int64 and bary (P,3) float64."""
-    pts = np.asarray(points_u, np.float64).reshape(-1, 2)
-    f = mesh.faces
-    g = grid if grid is not None else FaceGrid(mesh, cell)
-    tri, org, dims, cell, start, bin_face = g.tri, g.org, g.dims, g.cell, g.start, g.bin_face
+def scan_grid(grid: FaceGrid, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`locate`'s candidate scan: per point (P,2) m, among the faces of its grid
+    cell the one whose least barycentric is largest (the first in the cell's
+    order on a tie); face -1 where that is below -1e-12 (no face of the cell
+    holds the point), else the barycentrics clamped at 0. The compiled twin
+    is ti_kernels.embedding.scan_grid."""
+    tri, org, dims, cell, start, bin_face = grid.tri, grid.org, grid.dims, grid.cell, grid.start, grid.bin_face
     pc = np.clip(np.floor((pts - org) / cell).astype(np.int64), 0, dims - 1)
     pi, p = _expand(start, pc[:, 1] * dims[0] + pc[:, 0])
     fi = bin_face[p]
@@ -976,6 +969,26 @@ def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None,
         hit = score[top] >= -1e-12
         face[pi[top[hit]]] = fi[top[hit]]
         bary[pi[top[hit]]] = np.clip(w[top[hit]], 0.0, None)
+    return face, bary
+
+
+def locate(mesh: RemeshMesh, points_u: np.ndarray, *, cell: float | None = None,
+           grid: FaceGrid | None = None, scan=scan_grid) -> tuple[np.ndarray, np.ndarray]:
+    """Containing face and barycentrics of material-space points (P,2) m.
+
+    Faces are binned into a uniform hash grid over material space by their
+    bounding boxes (cell: default the root of the mean face area; `grid`: one
+    built before for this mesh, FaceGrid), each point tests only the faces of
+    its cell (`scan`: scan_grid, or its compiled twin), so the cost is about
+    O(P + F). A point in no face (outside the mesh) gets the nearest face
+    among those of the 8 nearest face centroids, with the barycentrics of the
+    nearest point on it (clamped: all >= 0).
+    Returns face (P,) int64 and bary (P,3) float64."""
+    pts = np.asarray(points_u, np.float64).reshape(-1, 2)
+    f = mesh.faces
+    g = grid if grid is not None else FaceGrid(mesh, cell)
+    face, bary = scan(g, pts)
+    tri = g.tri
     miss = np.nonzero(face < 0)[0]
     if len(miss):
         k = min(8, len(f))

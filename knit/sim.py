@@ -214,8 +214,9 @@ class KnitSim:
             print("remeshing the garment adaptively ...", end="", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         V = self.garment.vertex_count
+        from ti_kernels.embedding import scan_grid
         self.remesher = GarmentRemesher(self.garment, params_from_scene(self.scene),
-                                        self.scene.material.areal_density)
+                                        self.scene.material.areal_density, scan=scan_grid)
         x = self.model.positions()[:V].astype(np.float64)
         v = self.model.velocities()[:V].astype(np.float64)
         labels = self.layers.labels if self.layers is not None else None

@@ -293,7 +293,8 @@ class YarnGeometry:
         was in the old particles x_old (2V_old,3): no point moves at a
         remesh. x_new (2V,3) are the new mesh's particles; the fields are
         rewritten in place."""
-        from knit.adaptive import embed_layer_points, lattice_material_points, layer_points
+        from knit.adaptive import embed_layer_points, lattice_material_points
+        from ti_kernels.embedding import points_of
         pl = self.placement
         g = pl.bp_g.astype(np.float64)
         tri0, bary0 = pl.bp_tri.astype(np.int64), pl.bp_bary.astype(np.float64)
@@ -301,7 +302,8 @@ class YarnGeometry:
             self._material = lattice_material_points(remesher, tri0, bary0)
         if self._embedding is None:                 # on the lattice still
             self._embedding = (tri0, bary0, np.zeros((pl.bp_count, 3)))
-        points = layer_points(x_old, self.n_vertices, *self._embedding[:2], g, self._embedding[2])
+        tri, bary, off = self._embedding
+        points = points_of(x_old, self.n_vertices, tri, bary, g, off)
         self._embedding = embed_layer_points(mesh, x_new, *self._material, g, points)
         tri, bary, off = self._embedding
         self.n_vertices = int(mesh.vertex_count)

@@ -519,3 +519,54 @@ def test_adaptive_springs_store_the_lattice_energy_of_a_homogeneous_strain(sweat
     print(f"substeps adaptive {n} vs lattice {n0}; particles {len(ada.x)} vs {len(lat.x)}, "
           f"springs {len(ada.spring_ij)} vs {len(lat.spring_ij)}")
     assert 0 < n <= n0 and len(ada.x) < 0.3 * len(lat.x)        # measured 211 vs 219
+
+
+# ---------------------------------------------------------------- compiled twins (ti_kernels.embedding)
+
+def test_compiled_scan_equals_numpy_scan(ti_cpu):
+    """The kernel picks the numpy scan's face with its barycentrics, except on
+    ties (a point on an edge shared by two faces, where rounding decides):
+    there its face holds the point too, and both give the point back."""
+    from knit.remesh import FaceGrid, barycentric, scan_grid
+    from ti_kernels.embedding import scan_grid as scan_compiled
+    ties = 0
+    for seed in range(6):
+        m = grid(13, 9, 0.01, jitter=0.35 * (seed % 3 != 0), seed=seed)
+        rng = np.random.default_rng(seed)
+        p = np.concatenate([rng.uniform([-0.02, -0.02], [0.15, 0.11], (3000, 2)),
+                            m.u,                                          # ties on vertices
+                            0.5 * (m.u[m.faces[:, 0]] + m.u[m.faces[:, 1]])])   # and on edges
+        g = FaceGrid(m)
+        fa, ba = scan_grid(g, p)
+        fb, bb = scan_compiled(g, p)
+        assert np.array_equal(fa < 0, fb < 0) and (fa < 0).any() and (fa >= 0).any()
+        same = fa == fb
+        assert np.abs(ba[same] - bb[same]).max() < 1e-14
+        other = np.nonzero(~same)[0]
+        ties += len(other)
+        assert np.all(barycentric(p[other], *np.moveaxis(g.tri[fb[other]], 1, 0)).min(axis=1) >= -1e-12)
+        for f, b in ((fa, ba), (fb, bb)):
+            hit = f >= 0
+            assert np.abs(interpolate(m, m.u, f[hit], b[hit]) - p[hit]).max() < 1e-12
+        fl, bl = locate(m, p)
+        fc, bc = locate(m, p, scan=scan_compiled)
+        assert np.array_equal(fl[same], fc[same]) and np.abs(bl[same] - bc[same]).max() < 1e-14
+    assert ties < 0.01 * 6 * 3000
+
+
+def test_compiled_layer_points_and_offsets_equal_numpy(ti_cpu):
+    """points_of is knit.adaptive.layer_points; offsets_of inverts it to 1e-12 m."""
+    from knit.adaptive import layer_points
+    from ti_kernels.embedding import offsets_of, points_of
+    rng = np.random.default_rng(3)
+    V, P = 50, 4000
+    x2 = rng.normal(0.0, 0.2, (2 * V, 3))
+    tri = np.stack([rng.choice(V, 3, replace=False) for _ in range(P)])
+    bary = rng.dirichlet([1.0, 1.0, 1.0], P)
+    g = rng.uniform(0.0, 1.0, P)
+    off = rng.normal(0.0, 0.003, (P, 3))
+    assert np.abs(points_of(x2, V, tri, bary, g, off) - layer_points(x2, V, tri, bary, g, off)).max() < 1e-12
+    target = layer_points(x2, V, tri, bary, g) + rng.normal(0.0, 0.004, (P, 3))
+    o = offsets_of(x2, V, tri, bary, g, target)
+    assert np.abs(layer_points(x2, V, tri, bary, g, o) - target).max() < 1e-12
+    assert not np.allclose(o, 0.0)
