@@ -637,9 +637,9 @@ class ViewPainter:
             self._set_garment_colors(col)
         r.lights(r.camera.curr_position)
         s = r.scene
-        nb, nf = 3 * self.n_body_faces, r.surface_index_count
+        nb, nf, off = 3 * self.n_body_faces, r.surface_index_count, r.surface_offset
         if view in ("surface", "layers"):
-            r.mesh(nf)
+            r.mesh(nf - off, index_offset=off)
         elif view == "body":
             r.mesh(nb)
         elif view == "bonding":                # the yarn's bonding points, without the tubes
@@ -659,7 +659,7 @@ class ViewPainter:
         elif view == "adaptive":               # the lesson: the remesher's mesh, riding along
             mesh = self.adaptive_mesh()
             mesh.follow(sim, r.surface_layer)
-            r.mesh(nf)
+            r.mesh(nf - off, index_offset=off)
             s.lines(mesh.x, width=1.0, indices=mesh.lines, color=(0.08, 0.08, 0.1),
                     index_count=2 * mesh.edge_count)
         elif view == "mesh":

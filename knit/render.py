@@ -14,6 +14,12 @@ frame paid for 600,000 vertices even when none of the yarn was drawn (draw
 buffer kept between frames, keeps a host copy of the indices that changes
 only when they do, and hands both to the scene's own (C++) mesh call.
 
+Body faces under the garment (`hidden_body_faces`: inside the sweater, away
+from its openings) come first in the buffers; the views that draw the whole
+garment surface start their call after them (`surface_offset`), so lavapipe
+neither shades them nor paints over them (40 % of the body's 37,537
+triangles).
+
 Views: `surface` draws the body and the garment's outer particle layer;
 `both` draws the body, the inner layer (the fabric behind the loops) and the
 yarn tubes; `yarn` draws the body and the yarn, and the inner layer only
@@ -46,6 +52,36 @@ def focal_px(height: int, fov_deg: float) -> float:
     return float(height) / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
 
 
+HIDDEN_REACH = 0.06    # m: a hidden body vertex has a garment vertex this near, outside it
+HIDDEN_MARGIN = 0.08   # m: ... and that garment vertex this far from every opening
+
+
+def hidden_body_faces(body_vertices: np.ndarray, body_faces: np.ndarray, garment) -> np.ndarray:
+    """(Fb,) bool: the body's triangles that the garment (knit.garment.Garment,
+    at rest on the body at rest) hides from every camera outside it.
+
+    A body vertex is hidden when its nearest garment vertex is within
+    HIDDEN_REACH, lies outside it (along that garment vertex's outward
+    normal) and is at least HIDDEN_MARGIN from the garment's boundary (the
+    neck, hem and cuffs: what shows through an opening, or as an opening
+    slides along a limb, stays); a face is hidden when its three vertices
+    are. The garment is a closed tube between its openings, so nothing
+    hidden shows in a view that draws its whole surface (tested pixel for
+    pixel over the motion clips)."""
+    from scipy.spatial import cKDTree
+    X = np.asarray(garment.vertices, np.float64)
+    f = np.asarray(garment.faces, np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    key, count = np.unique(e[:, 0] * len(X) + e[:, 1], return_counts=True)
+    rim = np.unique(np.concatenate([key[count == 1] // len(X), key[count == 1] % len(X)]))
+    to_rim = cKDTree(X[rim]).query(X)[0] if len(rim) else np.full(len(X), np.inf)
+    B = np.asarray(body_vertices, np.float64)
+    d, near = cKDTree(X).query(B)
+    outside = np.einsum("ij,ij->i", X[near] - B, np.asarray(garment.normals, np.float64)[near]) > 0.0
+    hidden = (d < HIDDEN_REACH) & outside & (to_rim[near] >= HIDDEN_MARGIN)
+    return hidden[np.asarray(body_faces, np.int64)].all(axis=1)
+
+
 class Renderer:
     """Draws the skinned body, the garment surface and (optionally) the yarn.
 
@@ -58,14 +94,17 @@ class Renderer:
     Vg and Fg are the garment's capacity (the loop lattice's, with some
     headroom when the simulation remeshes, knit.sim.REMESH_HEADROOM): on an adaptive
     mesh (`set_mesh`) the first Vg' <= Vg slots hold its vertices and the
-    faces past its Fg' <= Fg are degenerate placeholders.
+    faces past its Fg' <= Fg are degenerate placeholders. `hidden_body`
+    (Fb,) bool: the body faces under the garment (hidden_body_faces), put
+    first and skipped where the whole surface is drawn (surface_offset;
+    `cull_hidden` False draws them).
     """
 
     def __init__(self, cfg: Render, body_faces: np.ndarray, n_body: int,
                  garment_faces: np.ndarray, n_garment: int, garment_colors: np.ndarray,
                  size: tuple[int, int] | None = None, show_window: bool = False,
                  title: str = "knitsim", view: str = "surface", yarn=None,
-                 face_capacity: int | None = None):
+                 face_capacity: int | None = None, hidden_body: np.ndarray | None = None):
         if view not in VIEWS:
             raise ValueError(f"view must be one of {VIEWS}")
         self.cfg, self.view, self.yarn = cfg, view, yarn
@@ -73,7 +112,10 @@ class Renderer:
         self.n_body, self.n_garment = n_body, n_garment      # garment: the slots' capacity
         self.garment_vertices = n_garment                    # the simulation mesh's vertices now
         self.garment_face_capacity = max(len(garment_faces), face_capacity or 0)
-        self.body_faces = body_faces.astype(np.int32)
+        hidden = np.zeros(len(body_faces), bool) if hidden_body is None else np.asarray(hidden_body, bool)
+        self.body_faces = body_faces.astype(np.int32)[np.argsort(~hidden, kind="stable")]
+        self.n_hidden_faces = int(hidden.sum())               # the first ones of body_faces
+        self.cull_hidden = True
         self.garment_faces = garment_faces.astype(np.int32) + n_body
         n = n_body + n_garment
         self.n_prefix_faces = len(self.body_faces) + self.garment_face_capacity
@@ -172,6 +214,15 @@ class Renderer:
         return 3 * (len(self.body_faces) + len(self.garment_faces))
 
     @property
+    def surface_offset(self) -> int:
+        """Where a call that draws the whole garment surface starts in the
+        index buffer: past the hidden body faces (none while `cull_hidden` is
+        off, or in the yarn view, which leaves out the surface under drawn
+        loops: the body shows through their gaps)."""
+        whole = self.view in ("both", "surface", "layers")
+        return 3 * self.n_hidden_faces if self.cull_hidden and whole else 0
+
+    @property
     def surface_vertex_count(self) -> int:
         """Vertices of the body and of the current garment mesh."""
         return self.n_body + self.garment_vertices
@@ -219,10 +270,11 @@ class Renderer:
     def draw(self):
         """Draw one frame into the canvas, in one mesh call."""
         self.lights()
+        off = self.surface_offset
         if self.yarn is not None and self.yarn.triangle_count > 0:
-            self.mesh(self.yarn.index_count, vertex_count=self.yarn.vertex_count)
+            self.mesh(self.yarn.index_count - off, index_offset=off, vertex_count=self.yarn.vertex_count)
         else:                                  # no tube: the used prefix alone
-            self.mesh(self.surface_index_count)
+            self.mesh(self.surface_index_count - off, index_offset=off)
         self.canvas.scene(self.scene)
 
     def mesh(self, index_count: int, index_offset: int = 0, vertex_count: int | None = None,

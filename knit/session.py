@@ -47,11 +47,13 @@ class Session:
         self.chart_name = chart.name if chart is not None else scene.pattern
         if view not in ("surface", "layers"):
             self.yarn = self._yarn(chart)
+        from knit.render import hidden_body_faces
         self.renderer = Renderer(scene.render, body_F, len(body_V), g.faces, self.vertex_capacity,
                                  garment_colors(self.sim, scene.render.garment_color),
                                  size=size, show_window=show_window,
                                  title=f"knitsim - {scene.name}", view=view, yarn=self.yarn,
-                                 face_capacity=self.sim.face_capacity)
+                                 face_capacity=self.sim.face_capacity,
+                                 hidden_body=hidden_body_faces(body_V, body_F, g))
         self.sim.remesh_hooks.append(self._remeshed)
         if self.sim.mesh is not None:       # remeshed at start-up: the yarn from the lattice at rest
             self._remeshed(self.sim, self.sim.lattice_rest_x)

@@ -107,3 +107,93 @@ def test_renderer_mesh_draws_what_ggui_scene_mesh_draws(ti_cpu):
         np.testing.assert_array_equal(ours, r.capture().astype(np.int16))
     finally:
         s.close()
+
+
+def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu):
+    """The body faces the garment hides (knit.render.hidden_body_faces, 40 % of
+    the body) are left out of the surface views' call: over every motion clip,
+    at its middle and its extreme, from the front, the side, the back and from
+    below the hem, the picture with them left out is the picture with them
+    drawn, except where the body pokes through the garment's triangles between
+    its particles (a few pixels: skin with them, the garment without, or the
+    background where an elbow pokes out past a sleeve's edge; a hole, where a
+    face that shows was left out, would show more than that, and not skin in
+    the picture with every face)."""
+    from knit.motion import available_clips
+    from knit.session import Session
+    cameras = [((0.0, 1.2, 2.0), (0.0, 1.12, 0.0)), ((2.0, 1.3, 0.3), (0.0, 1.1, 0.0)),
+               ((0.3, 1.4, -2.0), (0.0, 1.1, 0.0)), ((0.4, 0.35, 1.3), (0.0, 1.0, 0.0))]
+    scene = load_scene(ASSETS / "scenes" / "preview.toml")
+    scene.simulation.fps = 10.0                      # the clips' poses in a third of the frames
+    scene.simulation.settle_frames = 8
+    scene.layers.ratios = [1.0, 0.0, 0.0]            # full physics: no calibration pass
+    compared, shown = 0, []
+    for clip in available_clips():
+        s = Session(scene, clip, size=(240, 180), show_window=False, view="surface")
+        try:
+            r = s.renderer
+            assert 0.3 < r.n_hidden_faces / len(r.body_faces) < 0.6
+            for frame in range(1, 8 + 16):
+                s.advance()
+                if frame not in (8 + 7, 8 + 15):     # t = 0.7 s and 1.5 s of the clip
+                    continue
+                for eye, at in cameras:
+                    r.camera.position(*eye)
+                    r.camera.lookat(*at)
+                    pics = []
+                    for cull in (True, False):
+                        r.cull_hidden = cull
+                        pics.append(s.render_frame().astype(np.int16))
+                    r.cull_hidden = True
+                    culled, drawn = pics
+                    assert culled.std() > 10.0
+                    diff = np.any(culled != drawn, axis=-1)
+                    where = f"{clip} frame {frame} camera {eye}"
+                    assert diff.mean() < 1e-3, where
+                    skin = np.abs(drawn[diff][:, 0] - drawn[diff][:, 1]) < 25    # the body's (grey-beige)
+                    assert skin.all(), where
+                    red = culled[:, :, 0] > culled[:, :, 1] + 25                 # the garment's colour
+                    shown.append(red[diff])
+                    compared += 1
+        finally:
+            s.close()
+    assert compared == 4 * 2 * len(cameras)
+    shown = np.concatenate(shown)
+    assert shown.mean() > 0.9        # the garment there; else an elbow poking out of a silhouette
+    print(f"\n{compared} pictures, {len(shown)} pixels changed (the body poking through), "
+          f"{int(shown.sum())} of them now the garment")
+
+
+def _tube(radius, z0, z1, n_around=48, n_along=40, flip=False):
+    """An open cylinder about the z axis: vertices, faces (outward), normals."""
+    from types import SimpleNamespace
+    t = np.linspace(0.0, 2 * np.pi, n_around, endpoint=False)
+    z = np.linspace(z0, z1, n_along)
+    T, Z = np.meshgrid(t, z)
+    V = np.stack([radius * np.cos(T), radius * np.sin(T), Z], -1).reshape(-1, 3)
+    F = []
+    for j in range(n_along - 1):
+        for i in range(n_around):
+            a, b = j * n_around + i, j * n_around + (i + 1) % n_around
+            F += [[a, b, b + n_around], [a, b + n_around, a + n_around]]
+    N = V * [1.0, 1.0, 0.0] / radius
+    return SimpleNamespace(vertices=V, faces=np.array(F), normals=N * (-1 if flip else 1))
+
+
+def test_hidden_body_faces_on_a_tube():
+    """A body tube inside a sleeve: hidden exactly where it is more than
+    HIDDEN_MARGIN from the sleeve's ends; a body outside the sleeve, or
+    farther than HIDDEN_REACH inside it, hides nothing."""
+    from knit.render import HIDDEN_MARGIN, HIDDEN_REACH, hidden_body_faces
+    sleeve = _tube(0.1, 0.0, 0.5)
+    body = _tube(0.09, -0.1, 0.6, n_along=71)
+    hidden = hidden_body_faces(body.vertices, body.faces, sleeve)
+    z = body.vertices[body.faces][:, :, 2]
+    deep = (z.min(axis=1) > HIDDEN_MARGIN + 0.01) & (z.max(axis=1) < 0.5 - HIDDEN_MARGIN - 0.01)
+    near_end = (z.max(axis=1) < HIDDEN_MARGIN - 0.01) | (z.min(axis=1) > 0.5 - HIDDEN_MARGIN + 0.01)
+    assert hidden[deep].all() and not hidden[near_end].any()
+    outer = _tube(0.11, -0.1, 0.6, n_along=71)                       # the body over the sleeve
+    assert not hidden_body_faces(outer.vertices, outer.faces, sleeve).any()
+    thin = _tube(0.03, -0.1, 0.6, n_along=71)                         # out of reach inside
+    assert 0.1 - 0.03 > HIDDEN_REACH
+    assert not hidden_body_faces(thin.vertices, thin.faces, sleeve).any()
