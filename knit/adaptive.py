@@ -685,9 +685,10 @@ def embed_layer_points(mesh: AdaptiveMesh, x2: np.ndarray, chart: np.ndarray, u:
     new mesh whose particles are x2 (2V,3): (tri (P,3) int64 vertex ids,
     bary (P,3), offset (P,3) m in the face frame) such that layer_points
     returns exactly `points` (P,3), where they are now: no point moves at a
-    remesh (issue 5, part 4); the offset then turns with its face. The yarn's
-    359,376 points take the compiled kernels (ti_kernels.embedding: taichi
-    initialised), 0.65 s -> 0.05 s of every remesh."""
+    remesh (issue 5, part 4); the offset then turns with its face. Through the
+    compiled kernels (ti_kernels.embedding; taichi initialised): the default
+    sweater's 359,376 bonding points took 0.47-0.67 s here in numpy, now
+    0.07-0.11 s (the yarn's whole re-embedding 0.58-0.88 -> 0.10-0.14 s)."""
     from ti_kernels import embedding as te
     emb = embed(mesh, np.zeros((mesh.vertex_count, 3)), chart, u, scan=te.scan_grid)
     tri = np.zeros((len(chart), 3), np.int64)

@@ -13,6 +13,7 @@ Shapes and units: material points u (P,2) m; triangles in material space
 tri_u (F,3,2) m; particles x2 (2V,3) m (inner layer then outer); faces as
 vertex ids tri (P,3); barycentrics (P,3); thickness fraction g (P,).
 """
+import numpy as np
 import taichi as ti
 
 f64vec2 = ti.types.vector(2, ti.f64)
@@ -145,39 +146,36 @@ def frame_offsets(x2: ti.types.ndarray(dtype=ti.f64, ndim=2), V: ti.i64,
 def scan_grid(grid, pts):
     """knit.remesh.scan_grid compiled: grid a knit.remesh.FaceGrid, pts (P,2) m.
     Returns face (P,) int64 (-1: in no face of its cell) and bary (P,3)."""
-    import numpy as np
     P = len(pts)
     face = np.full(P, -1, np.int64)
     bary = np.zeros((P, 3))
     if P and len(grid.bin_face):
-        scan_cells(np.ascontiguousarray(pts, np.float64), np.ascontiguousarray(grid.tri, np.float64),
-                   np.ascontiguousarray(grid.start, np.int64),
-                   np.ascontiguousarray(grid.bin_face, np.int64),
+        scan_cells(_f64(pts), _f64(grid.tri), _i64(grid.start), _i64(grid.bin_face),
                    f64vec2(float(grid.org[0]), float(grid.org[1])), float(grid.cell),
                    int(grid.dims[0]), int(grid.dims[1]), face, bary)
     return face, bary
 
 
-def _f64(a):
-    import numpy as np
-    return np.ascontiguousarray(a, np.float64)
-
-
 def points_of(x2, V: int, tri, bary, g, offset):
     """knit.adaptive.layer_points compiled (with the offsets): (P,3) m."""
-    import numpy as np
-    out = np.zeros((len(tri), 3))
-    if len(tri):
-        layer_points(_f64(x2), int(V), np.ascontiguousarray(tri, np.int64), _f64(bary), _f64(g),
-                     _f64(offset), out)
-    return out
+    return _per_point(layer_points, x2, V, tri, bary, g, offset)
 
 
 def offsets_of(x2, V: int, tri, bary, g, points):
     """The face-frame offsets (P,3) m that make points_of return `points`."""
-    import numpy as np
+    return _per_point(frame_offsets, x2, V, tri, bary, g, points)
+
+
+def _per_point(kernel, x2, V, tri, bary, g, vectors):
     out = np.zeros((len(tri), 3))
     if len(tri):
-        frame_offsets(_f64(x2), int(V), np.ascontiguousarray(tri, np.int64), _f64(bary), _f64(g),
-                      _f64(points), out)
+        kernel(_f64(x2), int(V), _i64(tri), _f64(bary), _f64(g), _f64(vectors), out)
     return out
+
+
+def _f64(a):
+    return np.ascontiguousarray(a, np.float64)
+
+
+def _i64(a):
+    return np.ascontiguousarray(a, np.int64)
