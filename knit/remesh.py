@@ -105,16 +105,21 @@ def connectivity(faces: np.ndarray, vertex_count: int) -> Connectivity:
     a = faces.reshape(-1)
     b = faces[:, [1, 2, 0]].reshape(-1)
     key = np.minimum(a, b) * vertex_count + np.maximum(a, b)
-    uniq, inv, count = np.unique(key, return_inverse=True, return_counts=True)
-    if len(count) and count.max() > 2:
-        raise ValueError("non-manifold mesh: an edge has more than two faces")
-    edges = np.stack([uniq // vertex_count, uniq % vertex_count], axis=1)
-    order = np.argsort(inv, kind="stable")
+    # one stable sort: the half-edges by edge, each edge's in face order
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
     first = np.ones(len(order), bool)
-    first[1:] = inv[order][1:] != inv[order][:-1]
+    first[1:] = ks[1:] != ks[:-1]
+    if len(order) and np.diff(np.r_[np.flatnonzero(first), len(order)]).max() > 2:
+        raise ValueError("non-manifold mesh: an edge has more than two faces")
+    uniq = ks[first]
+    edge_of = np.cumsum(first) - 1                  # edge id of each sorted half-edge
+    inv = np.empty(len(order), np.int64)
+    inv[order] = edge_of
+    edges = np.stack([uniq // vertex_count, uniq % vertex_count], axis=1)
     he = -np.ones((len(edges), 2), np.int64)
-    he[inv[order[first]], 0] = order[first]
-    he[inv[order[~first]], 1] = order[~first]
+    he[edge_of[first], 0] = order[first]
+    he[edge_of[~first], 1] = order[~first]
     two = he[:, 1] >= 0
     if np.any(a[he[two, 0]] != b[he[two, 1]]):
         raise ValueError("faces are not consistently oriented")
