@@ -7,7 +7,6 @@ Exit codes: 0 success; 2 bad input (one line on stderr,
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -19,22 +18,7 @@ import numpy as np
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Drop what Taichi prints to stdout (its banner, 'Starting on arch') at the
-    file-descriptor level, so stdout carries only our output. Python's
-    sys.stdout object is left alone (replacing it makes Taichi wrap it)."""
-    sys.stdout.flush()
-    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
+from knit.taichi_setup import quiet_stdout as _quiet_stdout  # noqa: E402
 
 with _quiet_stdout():
     import taichi  # noqa: F401,E402

@@ -182,9 +182,17 @@ class Session:
         `log_json`, the per-frame record is written there on exit."""
         from knit.demo_ui import LiveDemo
         self.sim.warm_up()                    # no compile pause in the first frames
+        if self.sim.mesh is not None and self.sim.remesh_worker is None:
+            from knit.remesh_worker import RemeshWorker
+            self.sim.remesh_worker = RemeshWorker(self.sim)   # remeshes off the frame loop
         demo = LiveDemo(self, view=view or self.paint_view or self.renderer.view, log_json=log_json,
                         screenshot=screenshot)
-        demo.run(max_frames)
+        try:
+            demo.run(max_frames)
+        finally:
+            if self.sim.remesh_worker is not None:
+                self.sim.remesh_worker.close()
+                self.sim.remesh_worker = None
         return demo
 
     def close(self):

@@ -14,6 +14,7 @@ layers take over after them, the floating layer keeping the settled shape
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass
 
@@ -147,6 +148,9 @@ class KnitSim:
         self.mesh = None          # knit.adaptive.AdaptiveMesh once remeshed; None: the loop lattice
         self.remesher = None
         self.remesh_hooks = []    # f(sim, x_old (2V_old,3)) after each remesh (yarn, renderer)
+        self.mesh_version = 0     # bumped at each remesh and reset (a worker's result is for one)
+        self.remesh_worker = None # knit.remesh_worker.RemeshWorker: remesh off the frame loop
+        self.worker_ms = 0.0      # the worker's CPU ms for its last remesh (the schedule's share)
         self.next_remesh = None   # frame of the next scheduled remesh; None: no schedule
         self._recent_ms = []      # ms of the last RECENT_FRAMES frames, remeshes left out
         self.avatar = Avatar(scene.mannequin)
@@ -229,6 +233,7 @@ class KnitSim:
                 or len(arrays.spring_ij) > self.model.capacity_springs):
             raise ValueError("remesh: the adaptive mesh exceeds the lattice's capacity")
         self.mesh, self.builder, self.remesh_result = res.mesh, builder, res
+        self.mesh_version += 1
         self.model.refill(builder)
         self.rest_x = arrays.x.copy()
         self._refresh_bound(arrays)
@@ -256,8 +261,19 @@ class KnitSim:
         x_old, v_old = self.model.positions().astype(np.float64), self.model.velocities().astype(np.float64)
         labels = self.layers.labels if self.layers is not None else None
         res = self.remesher.remesh(self.mesh, x_old[:V], v_old[:V], labels)
-        T = res.transfer
         builder = build_adaptive_cuboid(self.remesher, self.garment, res.mesh, self.scene)
+        return self._apply_remesh(res, builder, x_old[:V], t0)
+
+    def _apply_remesh(self, res, builder, x_snap: np.ndarray, t0: float):
+        """Move onto res.mesh with its springs (builder), remeshed from the
+        inner layer x_snap (V,3): the current one (remesh_now) or a few frames
+        old (knit.remesh_worker): the new inner layer is the remesher's shape
+        plus the displacement since then, interpolated (exactly the
+        remesher's shape for the current one). None, the mesh kept, when the
+        new one exceeds the fields' capacity."""
+        V = self.vertex_count
+        x_old, v_old = self.model.positions().astype(np.float64), self.model.velocities().astype(np.float64)
+        T = res.transfer
         arrays = builder.arrays()
         if (len(arrays.x) > self.model.capacity_particles
                 or len(arrays.spring_ij) > self.model.capacity_springs
@@ -266,9 +282,11 @@ class KnitSim:
             self.times.remesh += self.last_remesh_ms
             return None
         self.mesh, self.builder, self.remesh_result = res.mesh, builder, res
+        self.mesh_version += 1
         self.model.refill(builder)
         self.rest_x = arrays.x.copy()
-        x = np.concatenate([res.x, res.x + T @ (x_old[V:2 * V] - x_old[:V])])
+        inner = res.x + T @ (x_old[:V] - x_snap)
+        x = np.concatenate([inner, inner + T @ (x_old[V:2 * V] - x_old[:V])])
         v = np.concatenate([T @ v_old[:V], T @ v_old[V:2 * V]])
         self.model.set_state(x=x, v=v)
         halvings = self.guard.halvings
@@ -330,14 +348,56 @@ class KnitSim:
     def _schedule_remesh(self, frame_ms: float):
         """Every [remesh] every frames, the interval stretched so that a
         remesh costs at most max_share of the frame time over its interval
-        (frames at the recent median)."""
+        (frames at the recent median); in line, or in `remesh_worker` when
+        the live window started one (`_remesh_in_worker`)."""
         self._recent_ms = (self._recent_ms + [frame_ms])[-RECENT_FRAMES:]
-        if self.next_remesh is None or self.frame < self.next_remesh:
+        if self.next_remesh is None:
+            return
+        w = self.remesh_worker
+        if w is not None and w.dead:            # it failed: remesh in line from now on
+            self._drop_worker("it stopped")
+            w = None
+        if w is not None:
+            self._remesh_in_worker(w)
+            return
+        if self.frame < self.next_remesh:
             return
         self.remesh_now()
+        self._next_remesh_after(self.last_remesh_ms)
+
+    def _next_remesh_after(self, cost_ms: float):
         r = self.scene.remesh
-        need = self.last_remesh_ms * (1.0 - r.max_share) / (r.max_share * max(self.recent_frame_ms(), 1e-3))
+        need = cost_ms * (1.0 - r.max_share) / (r.max_share * max(self.recent_frame_ms(), 1e-3))
         self.next_remesh = self.frame + max(r.every, int(math.ceil(need)))
+
+    def _remesh_in_worker(self, w):
+        """The schedule with a worker: a finished job applied (if it was made
+        for the current mesh and state: no in-line remesh or reset since), a
+        due one sent with a snapshot of this frame; the interval holds the
+        worker's CPU ms and the apply's together to the scene's share."""
+        got = w.poll()
+        if got is not None:
+            job, result = got
+            if isinstance(result, Exception):
+                self._drop_worker(f"{type(result).__name__}: {result}")
+                return
+            res, builder, self.worker_ms = result
+            if job == self.mesh_version:            # not remeshed in line meanwhile
+                self._apply_remesh(res, builder, self._worker_snapshot, time.perf_counter())
+            self._next_remesh_after(self.worker_ms + self.last_remesh_ms)
+        if self.frame >= self.next_remesh and w.busy is None:
+            V = self.vertex_count
+            x = self.model.positions()[:V].astype(np.float64)
+            v = self.model.velocities()[:V].astype(np.float64)
+            labels = self.layers.labels.copy() if self.layers is not None else None
+            if w.submit(self.mesh_version, self.remesher.params, self.mesh, x, v, labels):
+                self._worker_snapshot = x
+
+    def _drop_worker(self, why: str):
+        print(f"knitsim: warning: the remesh worker failed ({why}); remeshing between frames",
+              file=sys.stderr)
+        self.remesh_worker.close()
+        self.remesh_worker = None
 
     def _refresh_bound(self, arrays):
         """dt bound and substeps of the model's springs (an explicit substep
@@ -405,6 +465,7 @@ class KnitSim:
             self._set_substeps(self.base_substeps)
         self.model.set_state(x=self.rest_x, v=np.zeros_like(self.rest_x))
         self.model.a_source = None
+        self.mesh_version += 1       # a remesh in a worker was made from the state before
         self.proxy.reset()
         self.pose, self.root = self.pose_at(0)
         self.proxy.begin_frame(*self.proxy_state())

@@ -13,7 +13,9 @@ the suite took 87 s with the short form against 97 s without it (2 cores).
 The short form keeps what locates an error, the file, line and function;
 KNITSIM_TAICHI_DEBUG_INFO=full keeps Taichi's own.
 """
+import contextlib
 import os
+import sys
 
 TAICHI_VERSION = (1, 7, 4)
 
@@ -36,3 +38,20 @@ def short_debug_info() -> bool:
 
     ctx.get_pos_info = pos_info
     return True
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Drop what Taichi prints to stdout (its banner, 'Starting on arch') at the
+    file-descriptor level, so stdout carries only our output. Python's
+    sys.stdout object is left alone (replacing it makes Taichi wrap it)."""
+    sys.stdout.flush()
+    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)

@@ -259,3 +259,79 @@ def test_a_lattice_simulation_has_no_remeshing_level(ti_cpu):
     assert sim.set_remesh(False) is None
     with pytest.raises(ValueError, match="loop lattice"):
         sim.set_remesh(2.0)
+
+
+# ---------------------------------------------------------------- off the frame loop (knit.remesh_worker)
+
+def test_remesh_worker_matches_the_remesher_and_applies_without_a_jump(ti_cpu, capsys):
+    """The live window's worker process remeshes a snapshot of a frame while
+    the frames go on: its mesh is the one the same remesher makes in this
+    process from the same snapshot (numpy's scan both), and applied frames
+    later it moves no particle kept from the old mesh (the displacement since
+    the snapshot carried over); stale work is dropped after an in-line
+    remesh; a worker that dies leaves the remeshing in line."""
+    import time
+    from knit.adaptive import GarmentRemesher, params_from_scene
+    from knit.config import load_scene
+    from knit.remesh_worker import RemeshWorker
+    from knit.sim import KnitSim
+    scene = load_scene(PREVIEW)
+    scene.remesh.every = 3
+    sim = KnitSim(scene, "walk", remesh=True)
+    for _ in range(scene.simulation.settle_frames - 1):
+        sim.step()
+    w = sim.remesh_worker = RemeshWorker(sim)
+    applied = []
+    sim.remesh_hooks.append(lambda s, x_old: applied.append((x_old.copy(), s.model.positions())))
+    try:
+        t0 = time.perf_counter()
+        while not w._ready():                               # the process builds its remesher
+            assert time.perf_counter() - t0 < 120 and not w.dead
+            time.sleep(0.05)
+        sent = None
+        while sim.times.remeshes == 0:
+            V = sim.vertex_count
+            sim.step()                                      # sends a job, later applies it
+            if sent is None and w.busy is not None:
+                sent = (sim.mesh, sim._worker_snapshot.copy(), sim.model.velocities()[:V].astype(np.float64),
+                        sim.layers.labels.copy(), sim.frame)
+            assert sim.frame < scene.simulation.settle_frames + 200 and not w.dead
+        mesh0, x0, v0, labels0, frame0 = sent
+        assert sim.frame > frame0                           # applied frames after the snapshot
+        res = sim.remesh_result
+        ref = GarmentRemesher(sim.garment, params_from_scene(scene), scene.material.areal_density)
+        expect = ref.remesh(mesh0, x0, v0, labels0)
+        assert np.array_equal(res.mesh.faces, expect.mesh.faces)
+        np.testing.assert_array_equal(res.x, expect.x)
+        # the vertices kept from the old mesh stay where the frame left them, both layers
+        (x_old, x_new), = applied
+        T = res.transfer.tocsr()
+        kept = np.nonzero((T.getnnz(axis=1) == 1) & (T.max(axis=1).toarray().ravel() == 1.0))[0]
+        src = T[kept].indices
+        V0, V1 = len(x0), sim.vertex_count
+        assert len(kept) > 0.5 * V1 and not np.allclose(x_old[src], x0[src], atol=1e-4)   # it moved since
+        np.testing.assert_allclose(x_new[kept], x_old[src], atol=2e-6)
+        np.testing.assert_allclose(x_new[V1 + kept], x_old[V0 + src], atol=2e-6)
+        assert sim.guard.recoveries == 0
+        # a job made for an older mesh is dropped: remesh in line while one is in flight
+        sim.next_remesh = sim.frame
+        sim.step()                                          # sends the next job
+        assert w.busy is not None
+        sim.remesh_now()
+        n = sim.times.remeshes
+        while w.busy is not None:
+            sim.step()
+        assert sim.times.remeshes == n                      # the stale result was not applied
+        # a worker that dies: the sim says so and remeshes in line
+        w._proc.terminate()
+        w._proc.join(timeout=10)
+        sim.next_remesh = sim.frame + 1
+        while sim.remesh_worker is not None:
+            sim.step()
+            assert sim.frame < sim.next_remesh + 5
+        sim.step()
+        assert sim.times.remeshes == n + 1
+        assert "remesh worker failed" in capsys.readouterr().err
+    finally:
+        w.close()
+        sim.remesh_worker = None

@@ -196,3 +196,24 @@ def test_memory_stays_bounded_over_600_frames(display, tmp_path, coarse_scene):
     growth = rss[600] - rss[100]
     print(f"RSS growth frames 100-600: demo {growth:.1f} MB, GGUI one mesh call {ggui:.1f} MB")
     assert growth <= ggui + 50.0
+
+
+def test_window_remeshes_in_a_worker_process(display, tmp_path, coarse_scene):
+    """With --remesh the window remeshes off its frame loop (knit.remesh_worker):
+    remeshes land in the log (the frames that apply them), no warning that
+    the worker stopped, and the demo exits cleanly with its worker."""
+    log = tmp_path / "log.json"
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", DISPLAY=display)
+    r = subprocess.run([sys.executable, str(ROOT / "main.py"), "demo", "--scene", str(coarse_scene),
+                        "--remesh", "--max-frames", "160", "--size", "320x180", "--view", "surface",
+                        "--log-json", str(log)],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "remesh worker" not in r.stderr, r.stderr
+    applied = [f["frame"] for f in json.loads(log.read_text())["frames"] if f["stages_ms"]["remesh"] > 0]
+    assert applied, "no remesh applied"
+    from knit.config import load_scene
+    s = load_scene(coarse_scene)
+    due = s.simulation.settle_frames + s.remesh.every        # in line, the first lands here
+    assert applied[0] > due                                  # the worker's, frames after it was sent
+    print(f"\nremeshes applied at frames {applied} (the first due at {due})")
