@@ -109,7 +109,7 @@ def test_renderer_mesh_draws_what_ggui_scene_mesh_draws(ti_cpu):
         s.close()
 
 
-def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu):
+def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu, coarse_scene):
     """The body faces the garment hides (knit.render.hidden_body_faces, 40 % of
     the body) are left out of the surface views' call: over every motion clip,
     at its middle and its extreme, from the front, the side, the back and from
@@ -123,7 +123,7 @@ def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu):
     from knit.session import Session
     cameras = [((0.0, 1.2, 2.0), (0.0, 1.12, 0.0)), ((2.0, 1.3, 0.3), (0.0, 1.1, 0.0)),
                ((0.3, 1.4, -2.0), (0.0, 1.1, 0.0)), ((0.4, 0.35, 1.3), (0.0, 1.0, 0.0))]
-    scene = load_scene(ASSETS / "scenes" / "preview.toml")
+    scene = load_scene(coarse_scene)                 # the preview sweater, knit coarser: quicker
     scene.simulation.fps = 10.0                      # the clips' poses in a third of the frames
     scene.simulation.settle_frames = 8
     scene.layers.ratios = [1.0, 0.0, 0.0]            # full physics: no calibration pass
