@@ -69,11 +69,10 @@ def hidden_body_faces(body_vertices: np.ndarray, body_faces: np.ndarray, garment
     hidden shows in a view that draws its whole surface (tested pixel for
     pixel over the motion clips)."""
     from scipy.spatial import cKDTree
+    from knit.remesh import connectivity
     X = np.asarray(garment.vertices, np.float64)
-    f = np.asarray(garment.faces, np.int64)
-    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    key, count = np.unique(e[:, 0] * len(X) + e[:, 1], return_counts=True)
-    rim = np.unique(np.concatenate([key[count == 1] // len(X), key[count == 1] % len(X)]))
+    con = connectivity(garment.faces, len(X))
+    rim = np.unique(con.edges[con.boundary])
     to_rim = cKDTree(X[rim]).query(X)[0] if len(rim) else np.full(len(X), np.inf)
     B = np.asarray(body_vertices, np.float64)
     d, near = cKDTree(X).query(B)

@@ -150,7 +150,7 @@ class KnitSim:
         self.remesh_hooks = []    # f(sim, x_old (2V_old,3)) after each remesh (yarn, renderer)
         self.mesh_version = 0     # bumped at each remesh and reset (a worker's result is for one)
         self.remesh_worker = None # knit.remesh_worker.RemeshWorker: remesh off the frame loop
-        self.worker_ms = 0.0      # the worker's CPU ms for its last remesh (the schedule's share)
+        self._worker_snapshot = None  # (V,3) the inner layer its job in flight was made from
         self.next_remesh = None   # frame of the next scheduled remesh; None: no schedule
         self._recent_ms = []      # ms of the last RECENT_FRAMES frames, remeshes left out
         self.avatar = Avatar(scene.mannequin)
@@ -381,10 +381,10 @@ class KnitSim:
             if isinstance(result, Exception):
                 self._drop_worker(f"{type(result).__name__}: {result}")
                 return
-            res, builder, self.worker_ms = result
+            res, builder, worker_ms = result
             if job == self.mesh_version:            # not remeshed in line meanwhile
                 self._apply_remesh(res, builder, self._worker_snapshot, time.perf_counter())
-            self._next_remesh_after(self.worker_ms + self.last_remesh_ms)
+            self._next_remesh_after(worker_ms + self.last_remesh_ms)
         if self.frame >= self.next_remesh and w.busy is None:
             V = self.vertex_count
             x = self.model.positions()[:V].astype(np.float64)

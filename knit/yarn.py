@@ -329,8 +329,8 @@ class YarnGeometry:
         self._fresh = False
 
     def _tubes(self, x_field):
-        self.version += 1
         if self.n_draw:
+            self.version += 1
             tk.build_tubes(self.bp, x_field, self.bp_tri, self.bp_bary, self.n_vertices,
                            self.loop_p0, self.loop_nseg, self.loop_next, self.draw_loop,
                            self.draw_sides, self.draw_samples, self.draw_vbase, self.n_draw,

@@ -109,38 +109,27 @@ def on_face(q, bary: ti.template(), i):
 
 
 @ti.kernel
-def layer_points(x2: ti.types.ndarray(dtype=ti.f64, ndim=2), V: ti.i64,
-                 tri: ti.types.ndarray(dtype=ti.i64, ndim=2),
-                 bary: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                 g: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                 offset: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                 # outputs
-                 points: ti.types.ndarray(dtype=ti.f64, ndim=2)):
-    """Points barycentric in their faces at thickness g plus the offset in the
-    face frame (knit.adaptive.layer_points)."""
+def face_frame_map(x2: ti.types.ndarray(dtype=ti.f64, ndim=2), V: ti.i64,
+                   tri: ti.types.ndarray(dtype=ti.i64, ndim=2),
+                   bary: ti.types.ndarray(dtype=ti.f64, ndim=2),
+                   g: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                   given: ti.types.ndarray(dtype=ti.f64, ndim=2), inverse: ti.template(),
+                   # outputs
+                   out: ti.types.ndarray(dtype=ti.f64, ndim=2)):
+    """Per point, its spot on its face at thickness g, p0, and the face frame
+    F: out = p0 + F given (given the offsets: the points,
+    knit.adaptive.layer_points), or with `inverse` out = F^T (given - p0)
+    (given the points: the offsets that reach them; F is orthonormal)."""
     for i in range(tri.shape[0]):
         q = face_points(x2, V, i, tri, g)
-        p = on_face(q, bary, i) + face_frame(q) @ f64vec3(offset[i, 0], offset[i, 1], offset[i, 2])
+        v = f64vec3(given[i, 0], given[i, 1], given[i, 2])
+        r = f64vec3(0.0, 0.0, 0.0)
+        if ti.static(inverse):
+            r = face_frame(q).transpose() @ (v - on_face(q, bary, i))
+        else:
+            r = on_face(q, bary, i) + face_frame(q) @ v
         for d in ti.static(range(3)):
-            points[i, d] = p[d]
-
-
-@ti.kernel
-def frame_offsets(x2: ti.types.ndarray(dtype=ti.f64, ndim=2), V: ti.i64,
-                  tri: ti.types.ndarray(dtype=ti.i64, ndim=2),
-                  bary: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                  g: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                  points: ti.types.ndarray(dtype=ti.f64, ndim=2),
-                  # outputs
-                  offset: ti.types.ndarray(dtype=ti.f64, ndim=2)):
-    """The offsets in the face frame that take each point's spot on its face
-    to `points` (the frame is orthonormal: its transpose inverts it)."""
-    for i in range(tri.shape[0]):
-        q = face_points(x2, V, i, tri, g)
-        d = f64vec3(points[i, 0], points[i, 1], points[i, 2]) - on_face(q, bary, i)
-        o = face_frame(q).transpose() @ d
-        for k in ti.static(range(3)):
-            offset[i, k] = o[k]
+            out[i, d] = r[d]
 
 
 def scan_grid(grid, pts):
@@ -158,18 +147,18 @@ def scan_grid(grid, pts):
 
 def points_of(x2, V: int, tri, bary, g, offset):
     """knit.adaptive.layer_points compiled (with the offsets): (P,3) m."""
-    return _per_point(layer_points, x2, V, tri, bary, g, offset)
+    return _face_frame_map(x2, V, tri, bary, g, offset, False)
 
 
 def offsets_of(x2, V: int, tri, bary, g, points):
     """The face-frame offsets (P,3) m that make points_of return `points`."""
-    return _per_point(frame_offsets, x2, V, tri, bary, g, points)
+    return _face_frame_map(x2, V, tri, bary, g, points, True)
 
 
-def _per_point(kernel, x2, V, tri, bary, g, vectors):
+def _face_frame_map(x2, V, tri, bary, g, given, inverse: bool):
     out = np.zeros((len(tri), 3))
     if len(tri):
-        kernel(_f64(x2), int(V), _i64(tri), _f64(bary), _f64(g), _f64(vectors), out)
+        face_frame_map(_f64(x2), int(V), _i64(tri), _f64(bary), _f64(g), _f64(given), inverse, out)
     return out
 
 
