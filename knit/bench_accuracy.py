@@ -61,7 +61,8 @@ VARIANTS = (                    # (name, ratios tight/floating/loose)
 REFERENCE = "reference"
 REMESHED = ", remeshed"          # the name suffix of a variant's run on the adaptive mesh
 COARSE = 2.0                     # the coarser remeshing level also measured (RemeshParams.coarseness)
-COARSE_VARIANTS = ("hybrid 0.35/0.30/0.35", "full, automatic step")   # ... for these variants
+COARSE_VARIANTS = ("hybrid 0.35/0.30/0.35", "floating only 0/1/0",   # ... for these variants
+                   "full, automatic step")            # (0/1/0: the budget's cheapest pick)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -82,7 +83,8 @@ def make_plan(scene, clip, quick: bool) -> Plan:
     if quick:
         return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
                     scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True,
-                    coarse_variants=("full, automatic step",), render_frames=3)  # within 90 s
+                    coarse_variants=("floating only 0/1/0", "full, automatic step"),
+                    render_frames=3)                                  # within 90 s
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
                 scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
