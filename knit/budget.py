@@ -411,6 +411,10 @@ class BudgetController:
         self.last_ms = math.nan                # the rolling median now
         self._visit(self.current.key)
 
+    def set_settle_cost(self, cost: float):
+        """The relative cost the settle frames (full physics) are measured against."""
+        self.k[SETTLE] = self.k_front[SETTLE] = float(cost)
+
     # ---- predictions
     def predict(self, c) -> float:
         return self.s * self.k[c.key]
@@ -556,9 +560,16 @@ class FrameBudget:
                  log=print):
         self.sim, self.front, self.log = sim, front, log
         cands = applicable(front.candidates, sim)
-        full = next((c for c in cands if c.key[0] == FULL), None) or front.full_physics()
         self.controller = BudgetController(cands, budget_ms, scale_ms=prior_scale_ms(front, sim),
-                                           settle_cost=full.cost if full else None, tuning=tuning)
+                                           tuning=tuning)
+        # the settle frames run full physics at the level the start's pick
+        # moves the garment to (below): that level's full-physics cost
+        fulls = [c for c in cands if c.key[0] == FULL]
+        level = self.controller.current.remesh
+        full = (next((c for c in fulls if c.remesh == level), None)
+                or (fulls[0] if fulls else front.full_physics()))
+        if full is not None:
+            self.controller.set_settle_cost(full.cost)
         self.events = []
         self.switch_ms = []                # wall time of each re-division, ms
         self.frame_ms = []                 # (frame, ms) of every step seen

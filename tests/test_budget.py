@@ -334,6 +334,31 @@ def test_a_remeshed_simulation_switches_its_remeshing_level_to_meet_the_budget()
     assert fb.current.remesh is False
 
 
+def test_the_settle_frames_are_costed_at_the_level_the_start_moves_to():
+    """A start whose pick is on the coarse level (x2) settles there, in full
+    physics: the scale is measured against the coarse level's full-physics
+    run, not the finer one's (which would halve it here and pick a run twice
+    over the budget after the settle frames)."""
+    from dataclasses import replace as dc_replace
+    lattice = candidates()
+    fine = [dc_replace(c, remesh=True, cost=0.5 * c.cost) for c in lattice]
+    coarse = [dc_replace(c, remesh=2.0, cost=0.25 * c.cost, rms_error_mm=c.rms_error_mm + 2.0)
+              for c in lattice]
+    fr = Front(candidates=lattice + fine + coarse, reference=front().reference)
+    sim = LevelSim({1.0: 0.5, 2.0: 0.25}, true_costs(), lambda f: 1.0, noise=0.0)
+    cheapest = min(c.cost for c in lattice)
+    budget = 0.3 * cheapest * 100.0          # only the coarse level's cheapest fits
+    fb = FrameBudget(sim, fr, budget, log=lambda *_: None)
+    assert fb.current.remesh == 2.0 and sim.remesh_coarseness == 2.0
+    for _ in range(60):
+        fb.after_step(sim.step())
+        if sim.frame > sim.scene.simulation.settle_frames:
+            true_ms = sim.base_ms * sim.true_cost[sim.ratios] * sim.level_cost[sim.remesh_coarseness]
+            assert true_ms <= budget, f"frame {sim.frame}: {fb.current.name}"
+    assert fb.controller.s == pytest.approx(sim.base_ms, rel=1e-6)
+    assert fb.controller.switches == 0
+
+
 def test_build_ratios_splits_with_a_loose_layer():
     cands = candidates()
     assert build_ratios(cands, (0.35, 0.30, 0.35)) == (0.35, 0.30, 0.35)
