@@ -619,12 +619,12 @@ class ViewPainter:
         r, sim = self.r, self.sim
         self.note = ""
         if view in ("both", "yarn"):
-            r.update(sim.body_vertices(), sim.model.x, camera_pos=camera_pos)
+            r.update_posed(sim.pose, sim.root, sim.model.x, camera_pos=camera_pos)
             r.draw()
             return
         yarn, r.yarn = r.yarn, None         # the surface only: skip the tube update
         try:
-            r.update(sim.body_vertices(), sim.model.x)
+            r.update_posed(sim.pose, sim.root, sim.model.x)
         finally:
             r.yarn = yarn
         if view == "layers":

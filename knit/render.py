@@ -81,6 +81,27 @@ def hidden_body_faces(body_vertices: np.ndarray, body_faces: np.ndarray, garment
     return hidden[np.asarray(body_faces, np.int64)].all(axis=1)
 
 
+SEAM_MARGIN = 0.02     # m: body faces this near an open edge of its mesh are never culled
+
+
+def cullable_body_faces(body_vertices: np.ndarray, body_faces: np.ndarray) -> np.ndarray:
+    """(Fb,) bool: the body's triangles that back-face culling may leave out.
+    The body is closed but for the open ends of its limb and neck tubes,
+    buried in the torso; through the cracks along those seams a triangle
+    facing away can show, so the faces with a vertex within SEAM_MARGIN of
+    an open edge are always drawn (the picture is then the same, pixel for
+    pixel, tested)."""
+    from scipy.spatial import cKDTree
+    from knit.remesh import connectivity
+    V = np.asarray(body_vertices, np.float64)
+    con = connectivity(body_faces, len(V))
+    rim = np.unique(con.edges[con.boundary])
+    if not len(rim):
+        return np.ones(len(body_faces), bool)
+    near = cKDTree(V[rim]).query(V)[0] < SEAM_MARGIN
+    return ~near[np.asarray(body_faces, np.int64)].any(axis=1)
+
+
 class Renderer:
     """Draws the skinned body, the garment surface and (optionally) the yarn.
 
@@ -115,6 +136,7 @@ class Renderer:
         self.body_faces = body_faces.astype(np.int32)[np.argsort(~hidden, kind="stable")]
         self.n_hidden_faces = int(hidden.sum())               # the first ones of body_faces
         self.cull_hidden = True
+        self.cull_back = False          # bind_body turns it on (the body must be closed)
         self.garment_faces = garment_faces.astype(np.int32) + n_body
         n = n_body + n_garment
         self.n_prefix_faces = len(self.body_faces) + self.garment_face_capacity
@@ -188,6 +210,7 @@ class Renderer:
         self._idx = np.zeros(self.indices.shape[0], np.int32)
         self._vbo_key, self._vbo_rows = None, 0     # which buffers' version the rows hold
         self._idx_key, self._idx_rows = None, 0
+        self._idx_culled = False                    # whether the copy's body faces are culled
 
     def changed(self, indices: bool = False):
         """Say that the buffers were written (colours, positions; with
@@ -236,11 +259,47 @@ class Renderer:
             return 1
         return 1 if self.yarn is not None and self.yarn._levels_set and self.yarn.n_draw == 0 else 0
 
+    def bind_body(self, avatar):
+        """Skin the body here from now on (`update_posed`): the avatar's rest
+        mesh (the body's vertices, in its order) and binding as fields, and
+        leave out the body triangles that face away from the camera
+        (`cull_back`: the body is a closed surface wound outward)."""
+        n, B = self.n_body, len(avatar.joint_rest)
+        if len(avatar.mesh_v) != n:
+            raise ValueError("bind_body: the avatar's mesh is not this renderer's body")
+        self._skin_avatar = avatar
+        self._rest = ti.Vector.field(3, ti.f32, shape=n)            # m, rest pose
+        self._bones = ti.Vector.field(2, ti.i32, shape=n)           # the two bones of a vertex
+        self._weights = ti.Vector.field(2, ti.f32, shape=n)         # their weights (sum 1)
+        self._rot = ti.Matrix.field(3, 3, ti.f32, shape=B)          # skinning matrices: R
+        self._trans = ti.Vector.field(3, ti.f32, shape=B)           # ... and t, m
+        self._rest.from_numpy(np.asarray(avatar.mesh_v, np.float32))
+        self._bones.from_numpy(np.asarray(avatar.skin_bones, np.int32))
+        self._weights.from_numpy(np.asarray(avatar.skin_weights, np.float32))
+        self._cullable = ti.field(ti.i32, shape=len(self.body_faces))   # 1: may be culled
+        self._cullable.from_numpy(cullable_body_faces(avatar.mesh_v, self.body_faces)
+                                  .astype(np.int32))
+        self.cull_back = True
+
+    def update_posed(self, pose, root, particles_x, camera_pos=None):
+        """`update` with the body skinned here (bind_body) from the pose (15, 3)
+        rad and root (3,) m: the same vertices to f32 rounding as
+        Avatar.skin, without its numpy pass (2 ms a frame on the default body)."""
+        mats = self._skin_avatar.skinning_matrices(pose, root)
+        self._rot.from_numpy(mats[:, :3, :3].astype(np.float32))
+        self._trans.from_numpy(mats[:, :3, 3].astype(np.float32))
+        rb.skin_positions(self._rest, self._bones, self._weights, self._rot, self._trans,
+                          self.n_body, self.verts)
+        self._update_garment(particles_x, camera_pos)
+
     def update(self, body_vertices: np.ndarray, particles_x, camera_pos=None):
         """Fill the buffers: body from numpy skinning, garment surface and yarn
         from the particle field x (inner layer, then outer)."""
         self._body_field.from_numpy(np.asarray(body_vertices, dtype=np.float32))
         rb.copy_positions(self._body_field, 0, self.n_body, 0, self.verts)
+        self._update_garment(particles_x, camera_pos)
+
+    def _update_garment(self, particles_x, camera_pos):
         Vg = self.garment_vertices
         rb.copy_positions(particles_x, self.surface_layer * Vg, Vg, self.n_body, self.verts)
         n = self.n_body + self.n_garment
@@ -292,11 +351,17 @@ class Renderer:
             rb.pack_vertices(self.verts, self.normals, self.colors, nv, self._vbo)
             self._vbo_rows = nv
         key = (self._index_version, yv[1])
-        if key != self._idx_key:
+        if key != self._idx_key or self._idx_culled != self.cull_back:
             self._idx_key, self._idx_rows = key, 0
         if ni > self._idx_rows:
             rb.ints_to_array(self.indices, ni, self._idx)
             self._idx_rows = ni
+        f0, f1 = int(index_offset) // 3, min(ni // 3, len(self.body_faces))
+        if self.cull_back and f1 > f0:         # this frame's back faces of the body
+            eye = np.asarray(self.camera.curr_position, np.float32).reshape(3)
+            rb.cull_back_faces(self.verts, self.indices, self._cullable, f0, f1, ti.Vector(eye),
+                               self._idx)
+        self._idx_culled = self.cull_back
         self.scene.scene.mesh(get_field_info(self._vbo[:nv]), color is None,
                               get_field_info(self._idx[:ni]),
                               tuple(color) if color is not None else (0.5, 0.5, 0.5),

@@ -54,6 +54,7 @@ class Session:
                                  title=f"knitsim - {scene.name}", view=view, yarn=self.yarn,
                                  face_capacity=self.sim.face_capacity,
                                  hidden_body=hidden_body_faces(body_V, body_F, g))
+        self.renderer.bind_body(self.sim.avatar)     # skinned on the device, back faces culled
         self.sim.remesh_hooks.append(self._remeshed)
         if self.sim.mesh is not None:       # remeshed at start-up: the yarn from the lattice at rest
             self._remeshed(self.sim, self.sim.lattice_rest_x)
@@ -160,7 +161,8 @@ class Session:
             self._painter = self._painter or ViewPainter(self)
             self._painter.draw(self.paint_view, cam)
         else:
-            self.renderer.update(self.sim.body_vertices(), self.sim.model.x, camera_pos=cam)
+            self.renderer.update_posed(self.sim.pose, self.sim.root, self.sim.model.x,
+                                       camera_pos=cam)
             self.renderer.draw()
         self._render_ms += (time.perf_counter() - t0) * 1e3
         self._rendered += 1

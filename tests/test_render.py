@@ -109,16 +109,18 @@ def test_renderer_mesh_draws_what_ggui_scene_mesh_draws(ti_cpu):
         s.close()
 
 
-def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu, coarse_scene):
+def test_hidden_and_back_body_faces_change_no_pixel_but_poke_through(ti_cpu, coarse_scene):
     """The body faces the garment hides (knit.render.hidden_body_faces, 40 % of
-    the body) are left out of the surface views' call: over every motion clip,
+    the body) are left out of the surface views' call, and so are, each
+    frame, the body's faces that turn away from the camera (Renderer.cull_back,
+    away from the open seams of the body's mesh): over every motion clip,
     at its middle and its extreme, from the front, the side, the back and from
-    below the hem, the picture with them left out is the picture with them
-    drawn, except where the body pokes through the garment's triangles between
-    its particles (a few pixels: skin with them, the garment without, or the
-    background where an elbow pokes out past a sleeve's edge; a hole, where a
-    face that shows was left out, would show more than that, and not skin in
-    the picture with every face)."""
+    below the hem, the picture with them left out is the picture with every
+    face drawn, except where the body pokes through the garment's triangles
+    between its particles (a few pixels: skin with them, the garment without,
+    or the background where an elbow pokes out past a sleeve's edge; a hole,
+    where a face that shows was left out, would show more than that, and not
+    skin in the picture with every face)."""
     from knit.motion import available_clips
     from knit.session import Session
     cameras = [((0.0, 1.2, 2.0), (0.0, 1.12, 0.0)), ((2.0, 1.3, 0.3), (0.0, 1.1, 0.0)),
@@ -142,9 +144,9 @@ def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu, coarse_scene
                     r.camera.lookat(*at)
                     pics = []
                     for cull in (True, False):
-                        r.cull_hidden = cull
+                        r.cull_hidden = r.cull_back = cull
                         pics.append(s.render_frame().astype(np.int16))
-                    r.cull_hidden = True
+                    r.cull_hidden = r.cull_back = True
                     culled, drawn = pics
                     assert culled.std() > 10.0
                     diff = np.any(culled != drawn, axis=-1)
@@ -162,6 +164,54 @@ def test_hidden_body_faces_change_no_pixel_but_poke_through(ti_cpu, coarse_scene
     assert shown.mean() > 0.9        # the garment there; else an elbow poking out of a silhouette
     print(f"\n{compared} pictures, {len(shown)} pixels changed (the body poking through), "
           f"{int(shown.sum())} of them now the garment")
+
+
+def test_body_skinned_on_the_device_is_numpy_skinning(ti_cpu):
+    """Renderer.update_posed (the skinning kernel) against Avatar.skin on a
+    random pose within the limits: the same body to f32 rounding."""
+    from knit.avatar import JOINT_LIMITS
+    from knit.session import Session
+    scene = load_scene(ASSETS / "scenes" / "preview.toml")
+    s = Session(scene, "walk", size=(160, 120), show_window=False, view="surface")
+    try:
+        r = s.renderer
+        rng = np.random.default_rng(3)
+        lo, hi = np.asarray(JOINT_LIMITS)[..., 0], np.asarray(JOINT_LIMITS)[..., 1]
+        pose, root = rng.uniform(lo, hi), np.array([0.05, -0.02, 0.1])
+        r.update_posed(pose, root, s.sim.model.x)
+        ours = r.verts.to_numpy()[:r.n_body]
+        ref = s.sim.avatar.skin(pose, root)
+        assert np.abs(ref - s.sim.avatar.mesh_v).max() > 0.05      # the pose moves the body
+        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-6)
+    finally:
+        s.close()
+
+
+def test_cull_back_faces_leaves_out_exactly_the_faces_turned_away(ti_cpu):
+    """The kernel against the closed form on a sphere: a face is left out
+    (0, 0, 0) iff its normal points away from the eye, and never where it is
+    not cullable."""
+    import taichi as ti
+    import trimesh
+    from ti_kernels.render_buffers import cull_back_faces
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    V, F = m.vertices.astype(np.float32), m.faces.astype(np.int32)
+    eye = np.array([0.2, 0.4, 1.5], np.float32)
+    verts = ti.Vector.field(3, ti.f32, shape=len(V))
+    verts.from_numpy(V)
+    idx = ti.field(ti.i32, shape=F.size)
+    idx.from_numpy(F.reshape(-1))
+    cullable = ti.field(ti.i32, shape=len(F))
+    keep = np.arange(len(F)) % 7 == 0                   # these never culled
+    cullable.from_numpy((~keep).astype(np.int32))
+    out = np.full(F.size, -1, np.int32)
+    cull_back_faces(verts, idx, cullable, 5, len(F), ti.Vector(eye), out)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    front = np.einsum("ij,ij->i", n, eye - V[F[:, 0]]) > 0
+    want = np.where((front | keep)[:, None], F, 0)
+    want[:5] = -1                                       # before f0: untouched
+    np.testing.assert_array_equal(out.reshape(-1, 3), want)
+    assert 0.3 < front.mean() < 0.6
 
 
 def _tube(radius, z0, z1, n_around=48, n_along=40, flip=False):

@@ -84,3 +84,39 @@ def ints_to_array(src: ti.template(), n: ti.i32,
     """dst[i] = src[i] for i < n (the index buffer's host copy)."""
     for i in range(n):
         dst[i] = src[i]
+
+
+@ti.kernel
+def skin_positions(rest: ti.template(), bones: ti.template(), weights: ti.template(),
+                   rot: ti.template(), trans: ti.template(), n: ti.i32,
+                   # outputs
+                   dst: ti.template()):
+    """Linear blend skinning (knit.avatar.Avatar.skin) of the first n rest
+    vertices (m) into dst[:n]: dst_i = sum over the vertex's two bones b of
+    w_ib (R_b rest_i + t_b), (R_b, t_b) bone b's skinning matrix."""
+    for i in range(n):
+        p = rest[i]
+        out = ti.Vector([0.0, 0.0, 0.0])
+        for c in ti.static(range(2)):
+            b = bones[i][c]
+            out += weights[i][c] * (rot[b] @ p + trans[b])
+        dst[i] = out
+
+
+@ti.kernel
+def cull_back_faces(verts: ti.template(), indices: ti.template(), cullable: ti.template(),
+                    f0: ti.i32, f1: ti.i32, eye: ti.types.vector(3, ti.f32),
+                    # outputs
+                    dst: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    """dst = indices for the triangles f0 <= f < f1 that face the eye (their
+    winding's normal toward it) or are not `cullable`, (0, 0, 0) placeholders
+    for the others: on a closed, outward-wound surface seen from outside, a
+    triangle facing away is always behind one that faces the eye, so leaving
+    it out changes no pixel (knit.render.cullable_body_faces: where not)."""
+    for f in range(f0, f1):
+        i, j, k = indices[3 * f], indices[3 * f + 1], indices[3 * f + 2]
+        fn = (verts[j] - verts[i]).cross(verts[k] - verts[i])
+        front = cullable[f] == 0 or fn.dot(eye - verts[i]) > 0.0
+        dst[3 * f] = ti.select(front, i, 0)
+        dst[3 * f + 1] = ti.select(front, j, 0)
+        dst[3 * f + 2] = ti.select(front, k, 0)
