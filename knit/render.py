@@ -87,10 +87,11 @@ SEAM_MARGIN = 0.02     # m: body faces this near an open edge of its mesh are ne
 def cullable_body_faces(body_vertices: np.ndarray, body_faces: np.ndarray) -> np.ndarray:
     """(Fb,) bool: the body's triangles that back-face culling may leave out.
     The body is closed but for the open ends of its limb and neck tubes,
-    buried in the torso; through the cracks along those seams a triangle
-    facing away can show, so the faces with a vertex within SEAM_MARGIN of
-    an open edge are always drawn (the picture is then the same, pixel for
-    pixel, tested)."""
+    buried in the torso; a crack along those seams could show a triangle
+    facing away, so the faces with a vertex within SEAM_MARGIN of an open
+    edge are always drawn (86 % of the default body's faces stay cullable).
+    With the hidden faces and these left out, the picture changes only where
+    the body pokes through the garment (tests/test_render.py)."""
     from scipy.spatial import cKDTree
     from knit.remesh import connectivity
     V = np.asarray(body_vertices, np.float64)
@@ -117,7 +118,9 @@ class Renderer:
     faces past its Fg' <= Fg are degenerate placeholders. `hidden_body`
     (Fb,) bool: the body faces under the garment (hidden_body_faces), put
     first and skipped where the whole surface is drawn (surface_offset;
-    `cull_hidden` False draws them).
+    `cull_hidden` False draws them). After `bind_body`, the body is skinned
+    here and its faces turned away from the camera are left out of each
+    call (`cull_back`; False draws them).
     """
 
     def __init__(self, cfg: Render, body_faces: np.ndarray, n_body: int,
