@@ -189,11 +189,15 @@ class RemeshParams:
     max_aspect    longest over shortest edge the tensor may ask for
     margin        collapse hysteresis of knit.remesh
     min_angle_deg no collapse may make a triangle with a smaller angle
-    coarseness    >= 1: the field asks every edge this many times longer (the
-                  lengths min_edge, max_edge, refine_angle's span and the
-                  velocity term's all scaled by it: the tensor divided by its
-                  square, the clamps too); the level the frame-budget
-                  controller switches (knit.budget)
+    coarseness    >= 1: the field asks the edges the motion sets this many
+                  times longer (min_edge, max_edge and the velocity term's
+                  span scaled by it: that term and the clamps divided by its
+                  square); the curvature term is kept, since a longer edge
+                  across a turning surface (a shoulder, a sleeve) chords into
+                  the body (scaled too, 2.9 % of the default sweater's points
+                  sank over 1 mm at 0/1/0 x2; kept, 0.5 %, with 18 % more
+                  vertices); the level the frame-budget controller switches
+                  (knit.budget)
     """
     min_edge: float
     max_edge: float
@@ -359,14 +363,14 @@ class GarmentRemesher:
         """Per chart (n,2,2) tension tensors from the current shape x, velocity
         v and layer labels (see knit.remesh.tension_field)."""
         p = self.params
-        k = float(p.coarseness)                      # every length the field asks for, x k
+        k = float(p.coarseness)          # the lengths the motion and the clamps ask for, x k
         normals = rm._vertex_normals(x, mesh.faces)
         out = []
         for c in mesh.charts:
             cm = rm.RemeshMesh(x[c.vertex], c.u, v[c.vertex], c.faces)
             G = rm.surface_metric(mesh.X[c.vertex], c.u, c.faces)
             out.append(rm.tension_field(
-                cm, curvature_weight=1.0 / (k * p.refine_angle), velocity_weight=p.velocity_weight / k,
+                cm, curvature_weight=1.0 / p.refine_angle, velocity_weight=p.velocity_weight / k,
                 min_edge=k * p.min_edge, max_edge=k * p.max_edge,
                 layer=None if labels is None else labels[c.vertex], layer_scale=p.layer_scale,
                 normals=normals[c.vertex], metric=G, max_aspect=p.max_aspect))

@@ -136,9 +136,9 @@ class Remesh:
     max_aspect: float = 2.5         # longest / shortest edge the field may ask for
     min_angle: float = 12.0         # degrees, no collapse makes a smaller angle
     max_share: float = 0.15         # share of the frame time remeshing may take on average
-    coarseness: float = 1.0         # >= 1: every edge the tension field asks for this many
-                                    # times longer (the finest: this many loops); the
-                                    # frame-budget controller switches it online
+    coarseness: float = 1.0         # >= 1: the edges the motion asks for this many times
+                                    # longer (the finest: this many loops; the curvature
+                                    # term kept); the frame-budget controller switches it
 
 
 @dataclass(kw_only=True)

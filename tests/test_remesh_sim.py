@@ -199,22 +199,39 @@ def test_export_remesh_view_mesh_writes_frames(tmp_path):
 
 # ---------------------------------------------------------------- remeshing levels (issue 7, part 7)
 
-def test_coarseness_divides_the_tension_by_its_square(remeshed):
-    """Coarseness k asks every edge k times longer: the tension tensors (and
-    their clamps, [1/max_edge^2, 1/min_edge^2]) are the level-1 ones over k^2."""
+def test_coarseness_scales_the_motion_terms_and_keeps_the_curvature_term(remeshed):
+    """Coarseness k asks the edges the motion sets k times longer: with the
+    curvature term off, the tension tensors (and their clamps, [1/max_edge^2,
+    1/min_edge^2]) are the level-1 ones over k^2. The curvature term is
+    kept: with the motion term off, a vertex whose level-1 tensor lies within
+    both levels' clamps has the same tensor at level k (a coarse edge across
+    a turning surface chords into the body: scaled too, 2.9 % of the default
+    sweater's points sank over 1 mm at 0/1/0 x2, against 0.5 %)."""
     import dataclasses
     sim, _ = remeshed
     r, V = sim.remesher, sim.vertex_count
     x, v = sim.model.positions()[:V].astype(np.float64), sim.model.velocities()[:V].astype(np.float64)
+    v = v + np.random.default_rng(0).normal(0.0, 0.05, v.shape)      # some motion to refine by
     base = r.params
-    try:
-        R1 = r.tension(sim.mesh, x, v, sim.layers.labels)
-        r.params = dataclasses.replace(base, coarseness=2.0)
-        R2 = r.tension(sim.mesh, x, v, sim.layers.labels)
-    finally:
-        r.params = base
-    for a, b in zip(R1, R2):
-        assert np.allclose(b, a / 4.0, rtol=1e-9, atol=0.0)
+
+    def both(labels, **kw):
+        try:
+            r.params = dataclasses.replace(base, **kw)
+            R1 = r.tension(sim.mesh, x, v, labels)
+            r.params = dataclasses.replace(base, coarseness=2.0, **kw)
+            R2 = r.tension(sim.mesh, x, v, labels)
+        finally:
+            r.params = base
+        return np.concatenate(R1), np.concatenate(R2)
+
+    R1, R2 = both(sim.layers.labels, refine_angle=1e12, velocity_weight=5.0)   # motion alone
+    assert np.allclose(R2, R1 / 4.0, rtol=1e-9, atol=0.0)
+    lo, hi = 0.004, 0.3                      # m: wide clamps (the preview's are 25-30 mm)
+    R1, R2 = both(None, velocity_weight=0.0, min_edge=lo, max_edge=hi)          # curvature alone
+    top1, top2 = np.linalg.eigvalsh(R1)[:, 1], np.linalg.eigvalsh(R2)[:, 1]   # across the turn
+    inside = (top1 > 1.5 / hi ** 2) & (top1 < 1.0 / (1.5 * 2.0 * lo) ** 2)
+    assert inside.mean() > 0.05, inside.mean()
+    np.testing.assert_allclose(top2[inside], top1[inside], rtol=1e-6, atol=0.0)
 
 
 def test_set_remesh_switches_the_level_online(session):
