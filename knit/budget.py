@@ -306,6 +306,12 @@ def build_ratios(candidates, default) -> tuple:
 
 # ================================================================ the pick
 
+def remesh_coarseness(level) -> float:
+    """A candidate's remeshing level as a number: 0 the loop lattice (False),
+    1 the adaptive mesh (True), else its coarseness."""
+    return 0.0 if level is False else 1.0 if level is True else float(level)
+
+
 def pick(candidates, predicted_ms, budget_ms: float):
     """(candidate, within): the least-error candidate whose predicted ms is
     within budget_ms, ties to the cheaper; none within: the cheapest (ties to
@@ -488,8 +494,16 @@ class BudgetController:
         self.s_held *= g
 
     def settled(self):
-        """The settle frames are over: the pick with the measured scale (no dwell)."""
-        best, within = pick(self.candidates, self.predict, self.budget_ms)
+        """The settle frames are over: the pick with the measured scale (no
+        dwell), on the current remeshing level or a coarser one. The settle
+        frames ran on the garment at rest, whose adaptive mesh the velocity
+        term leaves coarser than in motion, so they flatter the finer levels
+        (the default sweater: 0/1/0 on level 1 predicted 24 ms from them,
+        measured 46, and back 17 frames later, an in-line remesh each way);
+        a finer level is left to the slow move up, measured in motion."""
+        level = remesh_coarseness(self.current.remesh)
+        allowed = [c for c in self.candidates if remesh_coarseness(c.remesh) >= level]
+        best, within = pick(allowed, self.predict, self.budget_ms)
         self.unreachable = not within
         return self._switch(best, "settled: the scale measured on the settle frames")
 

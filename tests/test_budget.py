@@ -359,6 +359,29 @@ def test_the_settle_frames_are_costed_at_the_level_the_start_moves_to():
     assert fb.controller.switches == 0
 
 
+def test_settle_frames_do_not_send_it_to_a_finer_level():
+    """Settle frames cheaper than the clip (the garment at rest, its adaptive
+    mesh coarser) would have it move to the finer level after them; it stays
+    on the level the start chose (or coarser) and leaves a move up to the
+    frames in motion: no level switch at the settle."""
+    from dataclasses import replace as dc_replace
+    lattice = candidates()
+    fine = [dc_replace(c, remesh=True, cost=0.5 * c.cost) for c in lattice]
+    coarse = [dc_replace(c, remesh=2.0, cost=0.25 * c.cost, rms_error_mm=c.rms_error_mm + 2.0)
+              for c in lattice]
+    fr = Front(candidates=lattice + fine + coarse, reference=front().reference)
+    settle = 20
+    sim = LevelSim({1.0: 0.5, 2.0: 0.25}, true_costs(), lambda f: 0.2 if f <= settle else 1.0,
+                   noise=0.0)
+    cheapest = min(c.cost for c in lattice)
+    budget = 0.3 * cheapest * 100.0          # only the coarse level's cheapest fits in motion
+    fb = FrameBudget(sim, fr, budget, log=lambda *_: None)
+    assert sim.levels == [2.0]
+    for _ in range(settle + 1):
+        fb.after_step(sim.step())
+    assert set(sim.levels) == {2.0} and fb.current.remesh == 2.0, (sim.levels, fb.current.name)
+
+
 def test_build_ratios_splits_with_a_loose_layer():
     cands = candidates()
     assert build_ratios(cands, (0.35, 0.30, 0.35)) == (0.35, 0.30, 0.35)
