@@ -231,7 +231,9 @@ def test_coarseness_scales_the_motion_terms_and_keeps_the_curvature_term(remeshe
     top1, top2 = np.linalg.eigvalsh(R1)[:, 1], np.linalg.eigvalsh(R2)[:, 1]   # across the turn
     inside = (top1 > 1.5 / hi ** 2) & (top1 < 1.0 / (1.5 * 2.0 * lo) ** 2)
     assert inside.mean() > 0.05, inside.mean()
-    np.testing.assert_allclose(top2[inside], top1[inside], rtol=1e-6, atol=0.0)
+    # (to 1e-3: the other direction's clamp differs between the levels, and the
+    # clamp in the rest metric couples the two a little; scaled, it is 0.25)
+    np.testing.assert_allclose(top2[inside], top1[inside], rtol=1e-3, atol=0.0)
 
 
 def test_set_remesh_switches_the_level_online(session):
