@@ -568,7 +568,7 @@ def time_render(sim, scene, frames: int) -> dict:
     try:
         r = s.renderer
         cam = r.camera.curr_position
-        r.update(s.sim.body_vertices(), s.sim.model.x,
+        r.update_posed(s.sim.pose, s.sim.root, s.sim.model.x,
                  camera_pos=(float(cam[0]), float(cam[1]), float(cam[2])))
         times = []
         for i in range(max(1, frames) + 1):

@@ -250,6 +250,12 @@ def level_of(remesh, coarseness=1.0):
     return True if c == 1.0 else c
 
 
+def level_coarseness(level) -> float:
+    """A level (level_of) as a number to order by: 0 the loop lattice (False),
+    1 the adaptive mesh (True), else its coarseness."""
+    return 0.0 if level is False else 1.0 if level is True else float(level)
+
+
 def remesh_level(sim):
     """The remeshing level a simulation runs at (level_of): False on the loop
     lattice, True or its coarseness on an adaptive mesh (`sim.mesh`,
@@ -305,12 +311,6 @@ def build_ratios(candidates, default) -> tuple:
 
 
 # ================================================================ the pick
-
-def remesh_coarseness(level) -> float:
-    """A candidate's remeshing level as a number: 0 the loop lattice (False),
-    1 the adaptive mesh (True), else its coarseness."""
-    return 0.0 if level is False else 1.0 if level is True else float(level)
-
 
 def pick(candidates, predicted_ms, budget_ms: float):
     """(candidate, within): the least-error candidate whose predicted ms is
@@ -501,8 +501,8 @@ class BudgetController:
         (the default sweater: 0/1/0 on level 1 predicted 24 ms from them,
         measured 46, and back 17 frames later, an in-line remesh each way);
         a finer level is left to the slow move up, measured in motion."""
-        level = remesh_coarseness(self.current.remesh)
-        allowed = [c for c in self.candidates if remesh_coarseness(c.remesh) >= level]
+        level = level_coarseness(self.current.remesh)
+        allowed = [c for c in self.candidates if level_coarseness(c.remesh) >= level]
         best, within = pick(allowed, self.predict, self.budget_ms)
         self.unreachable = not within
         return self._switch(best, "settled: the scale measured on the settle frames")

@@ -154,7 +154,6 @@ class Renderer:
             self.colors = ti.Vector.field(3, ti.f32, shape=n)
             self.indices = ti.field(ti.i32, shape=3 * self.n_prefix_faces)
         self._prefix_idx = ti.field(ti.i32, shape=3 * self.n_prefix_faces)   # staging
-        self._body_field = ti.Vector.field(3, ti.f32, shape=n_body)           # m, skinned body
         self._color_staging = ti.Vector.field(3, ti.f32, shape=n)
         self._version = self._index_version = 0       # bumped when the buffers change
         self._host_buffers()
@@ -285,24 +284,15 @@ class Renderer:
         self.cull_back = True
 
     def update_posed(self, pose, root, particles_x, camera_pos=None):
-        """`update` with the body skinned here (bind_body) from the pose (15, 3)
-        rad and root (3,) m: the same vertices to f32 rounding as
-        Avatar.skin, without its numpy pass (2 ms a frame on the default body)."""
+        """Fill the buffers: the body skinned here (bind_body) from the pose
+        (15, 3) rad and root (3,) m (Avatar.skin's vertices to f32 rounding,
+        without its numpy pass: 2 ms a frame on the default body), the garment
+        surface and yarn from the particle field x (inner layer, then outer)."""
         mats = self._skin_avatar.skinning_matrices(pose, root)
         self._rot.from_numpy(mats[:, :3, :3].astype(np.float32))
         self._trans.from_numpy(mats[:, :3, 3].astype(np.float32))
         rb.skin_positions(self._rest, self._bones, self._weights, self._rot, self._trans,
                           self.n_body, self.verts)
-        self._update_garment(particles_x, camera_pos)
-
-    def update(self, body_vertices: np.ndarray, particles_x, camera_pos=None):
-        """Fill the buffers: body from numpy skinning, garment surface and yarn
-        from the particle field x (inner layer, then outer)."""
-        self._body_field.from_numpy(np.asarray(body_vertices, dtype=np.float32))
-        rb.copy_positions(self._body_field, 0, self.n_body, 0, self.verts)
-        self._update_garment(particles_x, camera_pos)
-
-    def _update_garment(self, particles_x, camera_pos):
         Vg = self.garment_vertices
         rb.copy_positions(particles_x, self.surface_layer * Vg, Vg, self.n_body, self.verts)
         n = self.n_body + self.n_garment
