@@ -127,8 +127,6 @@ def _split(s: np.ndarray, b1: float, b2: float) -> tuple[np.ndarray, np.ndarray]
 
 
 ISLAND_ROUNDS = 4        # sigma corrections of small patches before the final absorption
-BALANCE_ROUNDS = 4       # quantile-cut corrections of a fresh division's shares
-BALANCE_TOLERANCE = 0.005
 
 
 def divide(sigma: np.ndarray, ratios, offset: np.ndarray, nbr: np.ndarray, *,
@@ -143,37 +141,15 @@ def divide(sigma: np.ndarray, ratios, offset: np.ndarray, nbr: np.ndarray, *,
     (ISLAND_ROUNDS times). A re-division (`previous` given) splits the plain
     sigma and keeps a previous label within the hysteresis band, and drops
     changes that would form a patch smaller than min_island. Either way,
-    what islands remain are then absorbed in the labels; a fresh division
-    then corrects its quantile cuts by the shares this moved and is redone
-    (BALANCE_ROUNDS times, until each share is within BALANCE_TOLERANCE)."""
+    what islands remain are then absorbed in the labels."""
     s = np.asarray(sigma, np.float64).copy()
     for _ in range(DIFFUSE_ITERS):
         s = 0.5 * s + 0.5 * neighbour_mean(s, offset, nbr)
-    if previous is not None and hysteresis > 0:
-        return _redivide(s, ratios, offset, nbr, np.asarray(previous, np.int8), hysteresis,
-                         min_island)
-    # absorbing the islands the sigma rounds leave moves vertices between
-    # layers (thin floating bands break into specks): the quantile cuts are
-    # corrected by the shares' error and the division redone
-    want = np.asarray(ratios, np.float64)
-    cuts = np.array([want[0], want[0] + want[1]])
-    for _ in range(BALANCE_ROUNDS):
-        labels = _fresh_division(s.copy(), cuts, offset, nbr, min_island)
-        err = np.bincount(labels, minlength=3) / len(labels) - want
-        if np.abs(err).max() <= BALANCE_TOLERANCE:
-            break
-        cuts = np.clip(cuts - np.array([err[0], err[0] + err[1]]), 0.0, 1.0)
-        cuts[0] = 0.0 if want[0] == 0 else cuts[0]          # an empty layer stays empty
-        cuts[1] = cuts[0] if want[1] == 0 else (1.0 if want[2] == 0 else cuts[1])
-    return labels
-
-
-def _fresh_division(s: np.ndarray, cuts, offset: np.ndarray, nbr: np.ndarray,
-                    min_island: int) -> np.ndarray:
-    """divide() without a previous division, at quantile cuts (b1, b2)."""
-    b1, b2 = float(cuts[0]), float(cuts[1])
+    b1 = ratios[0]
+    b2 = ratios[0] + ratios[1]
     src = np.repeat(np.arange(len(s)), np.diff(offset))
-    for _ in range(ISLAND_ROUNDS if min_island > 1 else 0):
+    again = previous is not None and hysteresis > 0
+    for _ in range(ISLAND_ROUNDS if min_island > 1 and not again else 0):
         labels, _ = _split(s, b1, b2)
         comp = _components(labels, offset, nbr)
         small = np.bincount(comp)[comp] < min_island
@@ -184,26 +160,19 @@ def _fresh_division(s: np.ndarray, cuts, offset: np.ndarray, nbr: np.ndarray,
         count = np.bincount(comp[src[border]], minlength=comp.max() + 1)
         has = small & (count[comp] > 0)
         s[has] = total[comp[has]] / count[comp[has]]
-    labels, _ = _split(s, b1, b2)
-    return absorb_islands(labels, offset, nbr, min_island).astype(np.int8)
-
-
-def _redivide(s: np.ndarray, ratios, offset: np.ndarray, nbr: np.ndarray, prev: np.ndarray,
-              hysteresis: float, min_island: int) -> np.ndarray:
-    """divide() with a previous division: hysteresis, then no specks of change."""
-    b1 = ratios[0]
-    b2 = ratios[0] + ratios[1]
     labels, rank = _split(s, b1, b2)
-    lo = np.array([0.0, b1, b2])[prev]           # the previous layer's rank interval
-    hi = np.array([b1, b2, 1.0])[prev]
-    empty = np.array([b1 <= 0, b2 <= b1, b2 >= 1.0])[prev]
-    keep = (rank > lo - hysteresis) & (rank < hi + hysteresis) & ~empty
-    labels = np.where(keep, prev, labels).astype(np.int8)
-    if min_island > 1:          # a change must be a patch of its own, not a speck
-        changed = labels != prev
-        comp = _components(np.where(changed, labels, 3 + prev), offset, nbr)
-        speck = changed & (np.bincount(comp)[comp] < min_island)
-        labels = np.where(speck, prev, labels).astype(np.int8)
+    if again:
+        prev = np.asarray(previous, np.int8)
+        lo = np.array([0.0, b1, b2])[prev]           # the previous layer's rank interval
+        hi = np.array([b1, b2, 1.0])[prev]
+        empty = np.array([b1 <= 0, b2 <= b1, b2 >= 1.0])[prev]
+        keep = (rank > lo - hysteresis) & (rank < hi + hysteresis) & ~empty
+        labels = np.where(keep, prev, labels).astype(np.int8)
+        if min_island > 1:          # a change must be a patch of its own, not a speck
+            changed = labels != prev
+            comp = _components(np.where(changed, labels, 3 + prev), offset, nbr)
+            speck = changed & (np.bincount(comp)[comp] < min_island)
+            labels = np.where(speck, prev, labels).astype(np.int8)
     return absorb_islands(labels, offset, nbr, min_island).astype(np.int8)
 
 

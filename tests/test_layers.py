@@ -92,10 +92,6 @@ def test_division_leaves_no_islands_and_low_sigma_is_tight(preview_mesh):
     assert np.bincount(L._components(raw, off, nbr)).min() < 16
     clean = L.divide(noisy, (0.35, 0.30, 0.35), off, nbr, min_island=16)
     assert np.bincount(L._components(clean, off, nbr)).min() >= 16
-    # absorbing the noise's specks moves 3 % of the vertices out of the floating
-    # layer in one pass; the corrected cuts bring every share back within 0.5 %
-    share = np.bincount(clean, minlength=3) / len(clean)
-    np.testing.assert_allclose(share, (0.35, 0.30, 0.35), atol=L.BALANCE_TOLERANCE)
 
 
 def test_hysteresis_holds_a_steady_poses_labels_still(preview_mesh):
