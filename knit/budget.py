@@ -396,15 +396,13 @@ class BudgetController:
     `observe(ms)` per frame returns the candidate to switch to, or None."""
 
     def __init__(self, candidates, budget_ms: float, *, scale_ms: float,
-                 settle_cost: float | None = None, tuning: Tuning | None = None):
+                 tuning: Tuning | None = None):
         self.candidates = list(candidates)
         if not self.candidates:
             raise ValueError("no candidates")
         self.budget_ms = float(budget_ms)
         self.t = tuning or Tuning()
         self.k = {c.key: c.cost for c in self.candidates}
-        if settle_cost:
-            self.k[SETTLE] = float(settle_cost)
         self.k_front = dict(self.k)
         self.measured = set()              # keys whose k was measured here
         self.s = float(scale_ms)           # ms per unit of relative cost
@@ -418,7 +416,8 @@ class BudgetController:
         self._visit(self.current.key)
 
     def set_settle_cost(self, cost: float):
-        """The relative cost the settle frames (full physics) are measured against."""
+        """The relative cost the settle frames (full physics) are measured
+        against; without it the settle frames teach the controller nothing."""
         self.k[SETTLE] = self.k_front[SETTLE] = float(cost)
 
     # ---- predictions

@@ -140,6 +140,7 @@ class Renderer:
         self.n_hidden_faces = int(hidden.sum())               # the first ones of body_faces
         self.cull_hidden = True
         self.cull_back = False          # bind_body turns it on (the body must be closed)
+        self._skin_avatar = None        # bind_body: the avatar update_posed skins
         self.garment_faces = garment_faces.astype(np.int32) + n_body
         n = n_body + n_garment
         self.n_prefix_faces = len(self.body_faces) + self.garment_face_capacity
@@ -288,6 +289,8 @@ class Renderer:
         (15, 3) rad and root (3,) m (Avatar.skin's vertices to f32 rounding,
         without its numpy pass: 2 ms a frame on the default body), the garment
         surface and yarn from the particle field x (inner layer, then outer)."""
+        if self._skin_avatar is None:
+            raise RuntimeError("Renderer.update_posed: call bind_body(avatar) first")
         mats = self._skin_avatar.skinning_matrices(pose, root)
         self._rot.from_numpy(mats[:, :3, :3].astype(np.float32))
         self._trans.from_numpy(mats[:, :3, 3].astype(np.float32))
