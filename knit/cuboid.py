@@ -133,6 +133,7 @@ def build_cuboid(garment: Garment, scene: Scene, builder: ParticleSystemBuilder 
     t = scene.gauge.thickness
     X = np.concatenate([V, V + t * N])                   # rest positions (2V,3) m
     mass = lumped_mass(vertex_areas(V, F), scene.material.areal_density)
+    first = b.particle_count
     b.add_particles(X if positions is None else positions, np.concatenate([mass, mass]))
     tangent, ring_of = course_tangents(V, garment.rings)
     topo = mesh_topology(V, F, ring_of, tangent)
@@ -160,4 +161,6 @@ def build_cuboid(garment: Garment, scene: Scene, builder: ParticleSystemBuilder 
     add(np.arange(nv), np.arange(nv) + nv, SpringType.VOLUMETRIC)
     add(ei[stretch], ej[stretch] + nv, SpringType.VOLUMETRIC_DIAGONAL)
     add(ej[stretch], ei[stretch] + nv, SpringType.VOLUMETRIC_DIAGONAL)
+    if first == 0:          # inner and outer of a vertex share the force gather's visit
+        b.pair_layers(nv)
     return b

@@ -99,7 +99,7 @@ class Integrator:
         if m.a_source != (g, damping):
             self.refresh_accelerations(m, g, damping)
         self._substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
-                       m.particle_count, g, damping, dt, math.exp(-air * dt), steps,
+                       m.particle_count, m.pairs, g, damping, dt, math.exp(-air * dt), steps,
                        m.x, m.v, m.a, m.v_pred)
 
     def _euler(self, m, dt, g, damping, air, after_positions):

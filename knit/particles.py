@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from ti_kernels.springs import ROW_MIN
+
 
 class SpringType(enum.IntEnum):
     """Spring kinds of the cuboid particle system (paper Fig. 2-3)."""
@@ -50,33 +52,58 @@ class ParticleArrays:
     adj_other: np.ndarray    # (L,) int32, the spring's other particle; L = 2M + padding
     adj_rest: np.ndarray     # (L,) m
     adj_k: np.ndarray        # (L,) N/m, 0 on padding entries
+    pairs: int = 0           # particles g and g + pairs (g < pairs) are paired (build_csr)
 
 
-# CSR rows shorter than this get zero-stiffness self entries (other = i, rest 0,
-# k 0: exactly zero force). Why: LLVM vectorises the gather loop 8 lanes x 2 on
-# this CPU, so a row of 16+ springs runs in vector code while a shorter row falls
-# back to scalar code, 2-3x slower per spring (padding sped the garment's gather
-# up ~15 %). Tuned for the AVX-512 x86 machines here; 1 disables it.
-ROW_MIN = 16
+# Every CSR row holds at least this many entries: shorter rows, empty ones too,
+# get zero-stiffness self entries (other = i, rest 0, k 0: exactly zero force).
+# The force gather sums the first ROW_MIN entries of a row in a loop of fixed
+# length (ti_kernels.springs.row_force), which LLVM vectorises and unrolls; it
+# relies on this padding. A paired particle's row (ParticleSystemBuilder.
+# pair_layers) holds ROW_MIN + 1 or more: its pair spring comes last.
+# (ROW_MIN itself is defined beside the gather, in ti_kernels.springs.)
 
 
 def build_csr(n: int, spring_ij: np.ndarray, rest: np.ndarray, k: np.ndarray,
-              row_min: int = ROW_MIN):
+              pairs: int = 0):
     """Per-particle incident-spring lists, each sorted by neighbour index.
 
     Returns (offset (n+1,), other (L,), rest (L,), k (L,)) with L = 2M + padding:
-    each spring appears once from each end; non-empty rows are padded to
-    `row_min` entries. Sorting by neighbour keeps a particle's reads close
-    together in memory.
+    each spring appears once from each end; rows are padded to ROW_MIN entries.
+    Sorting by neighbour keeps a particle's reads close together in memory.
+    With `pairs` P > 0, particles g and g + P (g < P) are paired: the spring
+    between them (one is required) is the last entry of both rows, and their
+    rows are padded to ROW_MIN + 1 (ti_kernels.springs.pair_accelerations).
     """
+    P = int(pairs)
+    if P < 0 or 2 * P > n:
+        raise ValueError(f"build_csr: {P} pairs need {2 * P} particles, have {n}")
     owner = np.concatenate([spring_ij[:, 0], spring_ij[:, 1]]).astype(np.int64)
+    other = np.concatenate([spring_ij[:, 1], spring_ij[:, 0]]).astype(np.int64)
+    rest = np.concatenate([rest, rest])
+    k = np.concatenate([k, k])
+    partner = np.full(n, -1, np.int64)
+    partner[:P], partner[P:2 * P] = np.arange(P, 2 * P), np.arange(P)
+    is_pair = (partner[owner] == other)
+    if P:
+        first = np.zeros(len(owner), bool)      # one pair entry per row, the first found
+        cand = np.flatnonzero(is_pair)
+        _, at = np.unique(owner[cand], return_index=True)
+        first[cand[at]] = True
+        is_pair = first
+        missing = np.setdiff1d(np.arange(2 * P), owner[is_pair])
+        if len(missing):
+            g = int(missing[0]) % P
+            raise ValueError(f"build_csr: pair {g}, {g + P} has no spring between them")
     degree = np.bincount(owner, minlength=n)
-    pad = np.repeat(np.arange(n), np.where(degree > 0, np.maximum(row_min - degree, 0), 0))
+    need = np.where(partner >= 0, ROW_MIN + 1, ROW_MIN)
+    pad = np.repeat(np.arange(n), np.maximum(need - degree, 0))
     owner = np.concatenate([owner, pad])
-    other = np.concatenate([spring_ij[:, 1], spring_ij[:, 0], pad])
-    rest = np.concatenate([rest, rest, np.zeros(len(pad))])
-    k = np.concatenate([k, k, np.zeros(len(pad))])
-    order = np.lexsort((other, owner))
+    other = np.concatenate([other, pad])
+    rest = np.concatenate([rest, np.zeros(len(pad))])
+    k = np.concatenate([k, np.zeros(len(pad))])
+    is_pair = np.concatenate([is_pair, np.zeros(len(pad), bool)])
+    order = np.lexsort((other, is_pair, owner))
     offset = np.zeros(n + 1, np.int32)
     np.cumsum(np.bincount(owner, minlength=n), out=offset[1:])
     return offset, other[order].astype(np.int32), rest[order], k[order]
@@ -90,6 +117,15 @@ class ParticleSystemBuilder:
         self._si, self._sj, self._srest, self._sk, self._skind = [], [], [], [], []
         self.particle_count = 0
         self.spring_count = 0
+        self.pairs = 0
+
+    def pair_layers(self, count: int) -> None:
+        """Pair particle g with g + count for g < count (the cuboid's inner and
+        outer particle of a vertex): a spring must join each pair; the force
+        kernel evaluates it once for both (build_csr, ti_kernels.springs)."""
+        if count < 0:
+            raise ValueError("pair_layers: count must be >= 0")
+        self.pairs = int(count)
 
     def add_particle(self, x, mass: float, fixed: bool = False) -> int:
         """One particle at x (3,) m of mass kg; returns its index."""
@@ -152,12 +188,12 @@ class ParticleSystemBuilder:
         ij = np.stack([cat(self._si, (0,), np.int32), cat(self._sj, (0,), np.int32)], axis=1)
         rest = cat(self._srest, (0,), np.float64)
         k = cat(self._sk, (0,), np.float64)
-        offset, other, adj_rest, adj_k = build_csr(len(x), ij, rest, k)
+        offset, other, adj_rest, adj_k = build_csr(len(x), ij, rest, k, self.pairs)
         return ParticleArrays(
             x=x, v=np.zeros_like(x), mass=mass, fixed=fixed,
             inv_mass=np.where(fixed, 0.0, 1.0 / mass), spring_ij=ij, spring_rest=rest,
             spring_k=k, spring_kind=cat(self._skind, (0,), np.int32), adj_offset=offset,
-            adj_other=other, adj_rest=adj_rest, adj_k=adj_k)
+            adj_other=other, adj_rest=adj_rest, adj_k=adj_k, pairs=self.pairs)
 
     def finalize(self, capacity_particles: int | None = None,
                  capacity_springs: int | None = None) -> "ParticleModel":
@@ -185,7 +221,7 @@ class ParticleModel:
     def __init__(self, capacity_particles: int, capacity_springs: int):
         n, m = capacity_particles, capacity_springs
         self.capacity_particles, self.capacity_springs = n, m
-        e = 2 * m + (ROW_MIN - 1) * n  # CSR entries: both ends of each spring, plus padding
+        e = 2 * m + (ROW_MIN + 1) * n  # CSR entries: both ends of each spring, plus padding
         self.capacity_entries = e
         self.x = ti.Vector.field(3, ti.f32, shape=n)        # (N,) vec3 f32, m, positions
         self.v = ti.Vector.field(3, ti.f32, shape=n)        # (N,) vec3 f32, m/s, velocities
@@ -202,6 +238,7 @@ class ParticleModel:
         self.spring_kind = ti.field(ti.i32, shape=m)        # (M,) i32, SpringType
         self.particle_count = 0
         self.spring_count = 0
+        self.pairs = 0            # particles g and g + pairs are paired (build_csr)
         self.host: ParticleArrays | None = None
         self.a_source = None  # (gravity, damping) a was computed with; None = stale
 
@@ -228,6 +265,7 @@ class ParticleModel:
         self.spring_k.from_numpy(_padded(h.spring_k, cm, np.float32))
         self.spring_kind.from_numpy(_padded(h.spring_kind, cm, np.int32))
         self.particle_count, self.spring_count, self.host = n, m, h
+        self.pairs = h.pairs
         self.a_source = None
 
     def set_state(self, x=None, v=None) -> None:

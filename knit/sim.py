@@ -603,9 +603,11 @@ class KnitSim:
     def _full_launch(self, n: int, decay: float):
         m, mat, sim = self.model, self.scene.material, self.scene.simulation
 
+        pairs = m.pairs if n == m.particle_count else 0     # warm_up launches with n = 0
+
         def launch(s0, steps):
             garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
-                             n, self.gravity, mat.damping, self.dt, decay,
+                             n, pairs, self.gravity, mat.damping, self.dt, decay,
                              self.plane0, self.plane1, self.plane_v, sim.collision_margin,
                              mat.friction, s0, 1.0 / self.substeps, steps,
                              m.x, m.v, m.a, m.v_pred)

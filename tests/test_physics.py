@@ -27,20 +27,32 @@ def taichi_cpu(ti_cpu):
     return ti_cpu
 
 
-def patch(nu=6, nv=5, w=0.01, c=0.008, t=0.004, mass=1e-3, k=None, fixed_top=False, rng=None):
+def patch(nu=6, nv=5, w=0.01, c=0.008, t=0.004, mass=1e-3, k=None, fixed_top=False, rng=None,
+          paired=True):
     """Two-layer lattice with every SpringType (interior particles carry 17 springs).
 
     With rng, every mass and spring stiffness is scaled by a random factor in [0.5, 2).
+    paired: the cuboid's layout (knit.cuboid): every inner particle first, then the
+    outer ones in the same order, each pair joined by its VOLUMETRIC spring and
+    declared to the builder (pair_layers), so the force gather visits the two at
+    once; else the layers interleaved, nothing paired.
     """
     k = k or {SpringType.STRETCH_COURSE: 60.0, SpringType.STRETCH_WALE: 80.0,
               SpringType.SHEAR: 10.0, SpringType.VOLUMETRIC: 40.0,
               SpringType.VOLUMETRIC_DIAGONAL: 40.0, SpringType.BENDING: 2.0}
     b = ParticleSystemBuilder()
-    iu, iv, layer = np.meshgrid(np.arange(nu), np.arange(nv), np.arange(2), indexing="ij")
-    x = np.stack([iu * w, iv * c, layer * t], axis=-1).reshape(-1, 3)
+    if paired:
+        p = lambda u, v, l: l * nu * nv + u * nv + v
+    else:
+        p = lambda u, v, l: (u * nv + v) * 2 + l
+    U, V, L = (a.ravel() for a in np.meshgrid(np.arange(nu), np.arange(nv), np.arange(2),
+                                              indexing="ij"))
+    x = np.zeros((2 * nu * nv, 3))
+    x[p(U, V, L)] = np.stack([U * w, V * c, L * t], axis=-1)
+    top = np.zeros(len(x), bool)
+    top[p(U, V, L)] = V == nv - 1
     jitter = (lambda size: rng.uniform(0.5, 2.0, size)) if rng else (lambda size: 1.0)
-    b.add_particles(x, mass * jitter(len(x)), fixed=fixed_top & (iv.ravel() == nv - 1))
-    p = lambda u, v, l: (u * nv + v) * 2 + l  # same order as the meshgrid above
+    b.add_particles(x, mass * jitter(len(x)), fixed=fixed_top & top)
     U, V = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
     U, V = U.ravel(), V.ravel()
 
@@ -60,6 +72,8 @@ def patch(nu=6, nv=5, w=0.01, c=0.008, t=0.004, mass=1e-3, k=None, fixed_top=Fal
         link(1, 0, l, 1 - l, SpringType.VOLUMETRIC_DIAGONAL)
         link(0, 1, l, 1 - l, SpringType.VOLUMETRIC_DIAGONAL)
     link(0, 0, 0, 1, SpringType.VOLUMETRIC)
+    if paired:
+        b.pair_layers(nu * nv)
     return b
 
 
@@ -144,9 +158,10 @@ def test_two_particle_spring_period():
     assert measured / period - 1 == pytest.approx(-wh ** 2 / 24, abs=2e-6)
 
 
-def test_momentum_is_conserved_without_external_forces():
+@pytest.mark.parametrize("paired", [True, False])
+def test_momentum_is_conserved_without_external_forces(paired):
     rng = np.random.default_rng(2)
-    model = patch().finalize()
+    model = patch(paired=paired).finalize()
     perturb(model, rng, dx=5e-4, dv=0.05, drift=(0.1, -0.05, 0.02))
     damping = 2e-3  # dashpots too: both ends see the same v_pred, so pair forces cancel
     dt = 0.5 * bound(model, damping)
@@ -288,6 +303,31 @@ def test_fused_and_hooked_verlet_paths_agree():
         np.testing.assert_allclose(out[path], out["hook"], rtol=0, atol=8 * EPS32 * scale)
 
 
+def test_paired_gather_equals_the_particle_rows():
+    """The pair visit (ti_kernels.springs.pair_accelerations: both layers of a
+    vertex at once, their spring evaluated once) against the same system with
+    nothing paired (every particle's whole row), fixed particles among them."""
+    rng = np.random.default_rng(8)
+    b = patch(fixed_top=True, rng=rng)
+    models = {}
+    for pairs in (b.pairs, 0):
+        b.pair_layers(pairs)
+        models[pairs] = m = b.finalize()
+        assert m.pairs == pairs
+        perturb(m, np.random.default_rng(9), dx=5e-4, dv=0.05)
+    start = models[0].positions()
+    args = dict(gravity=(0.0, -9.81, 0.0), damping=1e-3, air_damping=0.5)
+    dt = 0.5 * bound(models[0], 1e-3)
+    for m in models.values():
+        Integrator().run(m, dt, 9, **args)
+    paired, rows = models[30].positions(), models[0].positions()
+    fixed = models[0].host.fixed
+    assert fixed.sum() == 12 and np.array_equal(paired[fixed], start[fixed])
+    assert np.abs(rows - start).max() > 1e-4                          # it moved
+    # the same float32 springs summed in another order: a few ulps of the scale
+    np.testing.assert_allclose(paired, rows, rtol=0, atol=16 * EPS32 * np.abs(rows).max())
+
+
 @ti.func
 def floor_contact(i, dt, x, v, v_pred):
     """Inelastic floor at y = 0: the shape of a body-collision `constrain` func."""
@@ -353,14 +393,32 @@ def test_builder_csr_and_refill_invariants():
     assert model.particle_count == 24 and model.spring_count == b.spring_count
     assert np.array_equal(model.adj_offset.to_numpy()[:25], h.adj_offset)
     assert h.adj_offset[-1] == len(h.adj_other) == 2 * model.spring_count + np.sum(h.adj_k == 0)
-    for p in range(model.particle_count):  # each row: this particle's springs, sorted by neighbour
-        lo, hi = h.adj_offset[p], h.adj_offset[p + 1]
-        row, pad = h.adj_other[lo:hi], h.adj_k[lo:hi] == 0
-        assert np.all(np.diff(row) >= 0) and hi - lo >= 16  # padded with self entries
-        assert np.all(row[pad] == p) and np.all(h.adj_rest[lo:hi][pad] == 0)
-        mine = np.sort(np.r_[h.spring_ij[h.spring_ij[:, 0] == p, 1],
-                             h.spring_ij[h.spring_ij[:, 1] == p, 0]])
-        assert np.array_equal(row[~pad], mine)
+    assert h.pairs == 12
+    for layout in (h, patch(nu=4, nv=3, paired=False).arrays()):
+        P = layout.pairs
+        for p in range(len(layout.x)):
+            # each row: this particle's springs, sorted by neighbour, padded with self
+            # entries to 16; a paired particle's spring to its partner last, after 16 or more
+            lo, hi = layout.adj_offset[p], layout.adj_offset[p + 1]
+            row, pad = layout.adj_other[lo:hi], layout.adj_k[lo:hi] == 0
+            partner = (p + P) % (2 * P) if P else -1
+            if P:
+                assert row[-1] == partner and hi - lo >= 17
+                assert layout.adj_k[hi - 1] > 0 and np.sum(row == partner) == 1
+                row, pad = row[:-1], pad[:-1]
+            assert np.all(np.diff(row) >= 0) and len(row) >= 16
+            assert np.all(row[pad] == p) and np.all(layout.adj_rest[lo:hi][:len(row)][pad] == 0)
+            ij = layout.spring_ij
+            mine = np.sort(np.r_[ij[ij[:, 0] == p, 1], ij[ij[:, 1] == p, 0]])
+            assert np.array_equal(np.sort(layout.adj_other[lo:hi][layout.adj_k[lo:hi] > 0]), mine)
+    lonely = chain(n=3)
+    lonely.add_particle((1.0, 0.0, 0.0), 0.01)     # no spring: a row of 16 self entries
+    off = lonely.arrays().adj_offset
+    assert np.diff(off).tolist() == [16, 16, 16, 16]
+    unjoined = chain(n=4)
+    unjoined.pair_layers(2)                        # 0-2 and 1-3 have no spring between them
+    with pytest.raises(ValueError, match="pair 0, 2 has no spring"):
+        unjoined.arrays()
     x_field = model.x
     model.refill(patch(nu=5, nv=4))  # a new topology in the same fields
     assert model.x is x_field and model.particle_count == 40

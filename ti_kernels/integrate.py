@@ -27,7 +27,7 @@ import functools
 
 import taichi as ti
 
-from ti_kernels.springs import particle_acceleration, vec3
+from ti_kernels.springs import pair_accelerations, particle_acceleration, vec3
 
 
 @ti.func
@@ -43,6 +43,22 @@ def kick(i, a_new, dt, decay, v, a):
     """Particle i: v = (v + (a + a_new) dt/2) (paper eq. 6) * decay; a = a_new."""
     v[i] = (v[i] + (a[i] + a_new) * (0.5 * dt)) * decay
     a[i] = a_new
+
+
+@ti.func
+def kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+               gravity, damping, dt, decay, v, a):
+    """Visit g of the kick loop over range(n - pairs): the pair g, g + pairs while
+    g < pairs (ti_kernels.springs.pair_accelerations), else particle g + pairs."""
+    if g < pairs:
+        ap, aq = pair_accelerations(g, g + pairs, x, v_pred, inv_mass, adj_offset, adj_other,
+                                    adj_rest, adj_k, gravity, damping)
+        kick(g, ap, dt, decay, v, a)
+        kick(g + pairs, aq, dt, decay, v, a)
+    else:
+        i = g + pairs
+        kick(i, particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
+                                      adj_rest, adj_k, gravity, damping), dt, decay, v, a)
 
 
 @ti.kernel
@@ -82,22 +98,22 @@ def make_verlet_substeps(constrain=None):
     @ti.kernel
     def verlet_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                         adj_other: ti.template(), adj_rest: ti.template(),
-                        adj_k: ti.template(), n: ti.i32, gravity: vec3, damping: ti.f32,
-                        dt: ti.f32, decay: ti.f32, steps: ti.template(),
+                        adj_k: ti.template(), n: ti.i32, pairs: ti.i32, gravity: vec3,
+                        damping: ti.f32, dt: ti.f32, decay: ti.f32, steps: ti.template(),
                         # outputs: x, v, a, v_pred (in place)
                         x: ti.template(), v: ti.template(), a: ti.template(),
                         v_pred: ti.template()):
-        """`steps` whole Verlet substeps in one launch; top-level loops run in order."""
+        """`steps` whole Verlet substeps in one launch; top-level loops run in order.
+        The first `pairs` particles pair with the next `pairs` (kick_visit)."""
         for _ in ti.static(range(steps)):
             for i in range(n):
                 drift(i, x, v, a, inv_mass, dt, v_pred)
                 if ti.static(fused):
                     if inv_mass[i] > 0.0:
                         constrain(i, dt, x, v, v_pred)
-            for i in range(n):
-                kick(i, particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
-                                              adj_rest, adj_k, gravity, damping),
-                     dt, decay, v, a)
+            for g in range(n - pairs):
+                kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+                           gravity, damping, dt, decay, v, a)
     return verlet_substeps
 
 

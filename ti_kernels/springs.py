@@ -6,15 +6,26 @@ own entry: race-free without atomics. Every spring is evaluated twice (once
 from each end), but both ends compute bit-identical opposite forces, so
 momentum is conserved up to the rounding of the sums.
 
-Cost (40k particles, 17 springs each, 2 CPU cores): about 21 ns per particle,
-1.2 ns per spring end. LLVM vectorises the CSR loop 8 lanes x 2, so a row needs
-16+ entries to run in vector code (hence ROW_MIN padding); one sqrt and one
-division per spring end (ti.rsqrt compiles to the same; a bit-trick rsqrt with
-Newton steps was 15 % slower).
+Rows hold at least ROW_MIN (16) entries (short rows padded with zero self
+entries), so `row_force` sums the first ROW_MIN in a loop of fixed length,
+which LLVM vectorises and unrolls in full (two 8-lane bodies with hardware
+gathers on the AVX-512 Xeons here), and only the rest in a loop of variable
+length. Most garment rows have 17 entries; summing all 17 in one variable loop
+(a vector body and a scalar remainder) cost 1.12x the fixed-length form
+(alternating rounds, the default sweater's substep).
+
+Paired particles (`knit.particles.ParticleSystemBuilder.pair_layers`: the
+cuboid's inner and outer particle of a vertex, g and g + P) are visited
+together by `pair_accelerations`: their straight-through spring, the last
+entry of both rows, is evaluated once for both, and the rows before it have
+exactly 16 entries for almost every vertex, so they run in the fixed-length
+loop alone. The substep with pairs measured 0.82x the unpaired one.
 """
 import taichi as ti
 
 vec3 = ti.types.vector(3, ti.f32)
+
+ROW_MIN = 16    # every CSR row has at least this many entries (knit.particles.build_csr)
 
 
 @ti.func
@@ -32,19 +43,49 @@ def spring_force(xi, xj, vi, vj, rest, k, damping):
 
 
 @ti.func
+def row_force(xi, vi, x, v, lo, hi, adj_other, adj_rest, adj_k, damping):
+    """Force (N) of the CSR entries [lo, hi) on a particle at xi, vi; hi - lo >= ROW_MIN."""
+    f = vec3(0.0, 0.0, 0.0)
+    for e in range(lo, lo + ROW_MIN):           # fixed length: vectorised, unrolled
+        j = adj_other[e]
+        f += spring_force(xi, x[j], vi, v[j], adj_rest[e], adj_k[e], damping)
+    for e in range(lo + ROW_MIN, hi):
+        j = adj_other[e]
+        f += spring_force(xi, x[j], vi, v[j], adj_rest[e], adj_k[e], damping)
+    return f
+
+
+@ti.func
 def particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
                           gravity, damping):
     """a_i = g + F_i / m_i over particle i's CSR row (m/s^2); zero for a fixed particle."""
     acc = vec3(0.0, 0.0, 0.0)
     w = inv_mass[i]
     if w > 0.0:
-        xi, vi = x[i], v[i]
-        f = vec3(0.0, 0.0, 0.0)
-        for e in range(adj_offset[i], adj_offset[i + 1]):
-            j = adj_other[e]
-            f += spring_force(xi, x[j], vi, v[j], adj_rest[e], adj_k[e], damping)
+        f = row_force(x[i], v[i], x, v, adj_offset[i], adj_offset[i + 1], adj_other, adj_rest,
+                      adj_k, damping)
         acc = gravity + w * f
     return acc
+
+
+@ti.func
+def pair_accelerations(p, q, x, v, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+                       gravity, damping):
+    """(a_p, a_q) of paired particles p and q (m/s^2), as particle_acceleration
+    gives them: the last entry of both rows is their spring to each other (built
+    so by knit.particles.build_csr), evaluated once; rows hold ROW_MIN + 1 or more."""
+    xp, vp, xq, vq = x[p], v[p], x[q], v[q]
+    hp = adj_offset[p + 1] - 1
+    f_pq = spring_force(xp, xq, vp, vq, adj_rest[hp], adj_k[hp], damping)
+    fp = row_force(xp, vp, x, v, adj_offset[p], hp, adj_other, adj_rest, adj_k, damping)
+    fq = row_force(xq, vq, x, v, adj_offset[q], adj_offset[q + 1] - 1, adj_other, adj_rest,
+                   adj_k, damping)
+    ap, aq = vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0)
+    if inv_mass[p] > 0.0:
+        ap = gravity + inv_mass[p] * (fp + f_pq)
+    if inv_mass[q] > 0.0:
+        aq = gravity + inv_mass[q] * (fq - f_pq)
+    return ap, aq
 
 
 @ti.kernel
