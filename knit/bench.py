@@ -7,6 +7,13 @@ single times wander, ratios measured side by side hold).
 The peer is the demo's own source, executed unmodified except for two lines:
 its device (ours instead of the Vulkan device it would pick) and its grid size
 `n` (so n*n matches our particle count). Its `substep()` kernel is timed.
+
+Both sides are timed the same way: best of three batches, each batch as many
+substeps on each side (ours: `frames // 3` frames; the peer: that many frames'
+worth of our substeps). On these noisy machines a short batch catches a quiet
+moment more easily than a long one: timed in batches a tenth as long, our own
+frame measured 0.96x (median of 6 alternating pairs, the default sweater), so
+batches of unequal length would bias the ratio.
 """
 from __future__ import annotations
 
@@ -61,10 +68,10 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
         sim.step()                          # compile, then let the garment settle
     frames_done = sim.frame
     n_p, n_sub = sim.particle_count, sim.substeps
-    rounds = []
+    rounds, per_batch = [], max(1, frames // 3)
     for _ in tqdm(range(ROUNDS), desc="bench core vs peer", unit="round", disable=quiet):
-        t_frame = _timed(sim.step, max(1, frames // 3))
-        peer = run_peer_process(n_p, arch)
+        t_frame = _timed(sim.step, per_batch)
+        peer = run_peer_process(n_p, arch, repeats=per_batch * n_sub)   # as many substeps
         ours = t_frame * 1e9 / (n_p * n_sub)
         rounds.append((ours / peer["ns_per_particle_substep"], t_frame, peer))
     ratio, t_frame, peer = sorted(rounds, key=lambda r: r[0])[len(rounds) // 2]
@@ -74,6 +81,7 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
             "ns_per_particle_substep": t_frame * 1e9 / (n_p * n_sub),
             "springs_per_particle": 2.0 * sim.spring_count / n_p,
             "penetration_mm": sim.penetration() * 1e3, "settle_frames": settle,
+            "frames_per_batch": per_batch,
             "frames_simulated": frames_done}
     if sim.mesh is not None:
         core["remesh"] = sim.remesh_record()
@@ -126,12 +134,14 @@ def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=Non
             "ratio_hybrid_over_full": float(np.median(t_hyb / t_full))}
 
 
-def run_peer_process(particles: int, arch: str) -> dict:
-    """run_peer in a child process (it calls ti.init itself); returns its record."""
+def run_peer_process(particles: int, arch: str, repeats: int = 200) -> dict:
+    """run_peer in a child process (it calls ti.init itself); returns its record.
+    repeats: substeps per timed batch (give the number ours runs per batch)."""
     code = ("import json, os, sys; os.environ.setdefault('TI_SKIP_VERSION_CHECK', 'ON'); "
             f"sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r}); "
             "from knit.bench import run_peer; "
-            f"print('KNITSIM_PEER ' + json.dumps(run_peer({int(particles)}, {arch!r})))")
+            f"print('KNITSIM_PEER ' + json.dumps(run_peer({int(particles)}, {arch!r}, "
+            f"{int(repeats)})))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     for line in r.stdout.splitlines():
         if line.startswith("KNITSIM_PEER "):
@@ -179,6 +189,7 @@ def run_peer(particles: int, arch: str, repeats: int = 200) -> dict:
     pairs = sum(max(n - abs(di), 0) * max(n - abs(dj), 0) for di, dj in offsets) // 2
     substeps = int(ns["substeps"])                    # the demo's own per 1/60 s frame
     return {"name": "taichi mass_spring_3d_ggui", "source": str(peer_source()), "n": n,
+            "substeps_per_batch": int(repeats),
             "particles": n * n, "springs": pairs, "springs_per_particle": len(offsets),
             "substeps": substeps, "ms_per_frame": t * 1e3 * substeps,
             "ms_per_substep": t * 1e3, "ns_per_particle_substep": t * 1e9 / (n * n)}

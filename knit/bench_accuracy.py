@@ -464,8 +464,9 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
     n_p, n_sub = full_auto.particle_count, full_auto.substeps
     rounds = []
     for _ in range(plan.peer_rounds):
-        t = _timed(full_auto.step, 2 if plan.quick else 3)
-        peer = run_peer_process(n_p, arch)
+        per_batch = 2 if plan.quick else 3
+        t = _timed(full_auto.step, per_batch)
+        peer = run_peer_process(n_p, arch, repeats=per_batch * n_sub)  # as many substeps
         ours = t * 1e9 / (n_p * n_sub)
         rounds.append({"ratio": ours / peer["ns_per_particle_substep"], "ms_per_frame": t * 1e3,
                        "ns_per_particle_substep": ours, "peer": peer})
@@ -475,8 +476,10 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
             "ns_per_particle_substep": mid["ns_per_particle_substep"],
             "peer_ns_per_particle_substep": mid["peer"]["ns_per_particle_substep"],
             "ratio_core_over_peer": mid["ratio"],
-            "method": f"full physics at the automatic step timed (best of 3 batches), then the "
-                      f"peer in a fresh process; {plan.peer_rounds} round(s), median ratio",
+            "method": f"full physics at the automatic step timed (best of 3 batches of "
+                      f"{2 if plan.quick else 3} frames), then the peer in a fresh process "
+                      f"(best of 3 batches of as many substeps); {plan.peer_rounds} round(s), "
+                      f"median ratio",
             "rounds": [{k: r[k] for k in ("ratio", "ms_per_frame", "ns_per_particle_substep")}
                        | {"peer_ns_per_particle_substep": r["peer"]["ns_per_particle_substep"]}
                        for r in rounds]}

@@ -72,7 +72,10 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
     loops on the calling thread, for lists so short that waking the worker
     threads costs more (knit.sim's LIST_SHARE and SERIAL_BELOW say when).
     With `self_collide` (static), particles with self-collision pairs this
-    frame (the loose layer's) add the pairs' repulsion (ti_kernels.self_collision)."""
+    frame (the loose layer's) add the pairs' repulsion (ti_kernels.self_collision).
+    The kick visits particles one by one: garment_substeps' pair visit of the
+    two layers, tried here by the flag, measured 0.99x with self-collision
+    (24 alternating rounds, the default sweater at 0.35/0.30/0.35)."""
     for u in ti.static(range(steps)):
         alpha = (s0 + u + 1) * inv_total
         ti.loop_config(serialize=serial)
