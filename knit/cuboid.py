@@ -2,7 +2,8 @@
 
 Every garment vertex carries two particles: inner (k = 0, toward the body)
 at the vertex and outer (k = 1) `thickness` along its normal. Particle index:
-inner = vertex id, outer = V + vertex id. Springs, all with rest lengths from
+inner = vertex id, outer = V + vertex id, declared as pairs to the builder
+(`pair_layers`: the force gather visits both at once). Springs, all with rest lengths from
 the rest garment (so they can be regenerated for any mesh, remeshed or not):
 
   STRETCH_COURSE       mesh edges along a course (same ring), each layer; rest ~ w

@@ -8,9 +8,8 @@ momentum is conserved up to the rounding of the sums.
 
 Rows hold at least ROW_MIN (16) entries (short rows padded with zero self
 entries), so `row_force` sums the first ROW_MIN in a loop of fixed length,
-which LLVM vectorises and unrolls in full (two 8-lane bodies with hardware
-gathers on the AVX-512 Xeons here), and only the rest in a loop of variable
-length. Most garment rows have 17 entries; summing all 17 in one variable loop
+which LLVM vectorises with no scalar remainder (8 lanes, hardware gathers on
+the AVX-512 Xeons here), and only the rest in a loop of variable length. Most garment rows have 17 entries; summing all 17 in one variable loop
 (a vector body and a scalar remainder) cost 1.12x the fixed-length form
 (alternating rounds, the default sweater's substep).
 
@@ -19,7 +18,9 @@ cuboid's inner and outer particle of a vertex, g and g + P) are visited
 together by `pair_accelerations`: their straight-through spring, the last
 entry of both rows, is evaluated once for both, and the rows before it have
 exactly 16 entries for almost every vertex, so they run in the fixed-length
-loop alone. The substep with pairs measured 0.82x the unpaired one.
+loop alone. The default sweater's full-physics substep (alternating rounds,
+a 2-core Xeon): 0.80-0.82x the plain variable-length gather with pairs,
+0.85-0.92x with the fixed-length rows alone.
 """
 import taichi as ti
 
