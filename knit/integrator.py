@@ -79,7 +79,7 @@ class Integrator:
     def refresh_accelerations(self, model: ParticleModel, gravity, damping: float) -> None:
         """a = F(x, v)/m + g at the current state, so the next Verlet step starts consistent."""
         m = model
-        gather_forces(m.x, m.v, m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+        gather_forces(m.x, m.v, m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                       m.particle_count, gravity, damping, m.a)
         m.a_source = (tuple(gravity), damping)
 
@@ -92,18 +92,18 @@ class Integrator:
         advance_positions(m.x, m.v, m.a, m.inv_mass, m.particle_count, dt, m.v_pred)
         after_positions(dt)
         gather_forces_update_velocities(m.x, m.v_pred, m.inv_mass, m.adj_offset, m.adj_other,
-                                        m.adj_rest, m.adj_k, m.particle_count, g, damping,
+                                        m.adj_kr, m.adj_k, m.particle_count, g, damping,
                                         dt, math.exp(-air * dt), m.v, m.a)
 
     def _verlet_fused(self, m, dt, g, damping, air, steps):
         if m.a_source != (g, damping):
             self.refresh_accelerations(m, g, damping)
-        self._substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+        self._substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                        m.particle_count, m.pairs, g, damping, dt, math.exp(-air * dt), steps,
                        m.x, m.v, m.a, m.v_pred)
 
     def _euler(self, m, dt, g, damping, air, after_positions):
-        gather_forces(m.x, m.v, m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+        gather_forces(m.x, m.v, m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                       m.particle_count, g, damping, m.a)
         kernel = (explicit_euler_step if self.method is Method.EXPLICIT_EULER
                   else symplectic_euler_step)

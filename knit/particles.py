@@ -230,7 +230,7 @@ class ParticleModel:
         self.inv_mass = ti.field(ti.f32, shape=n)           # (N,) f32, 1/kg, 0 = fixed
         self.adj_offset = ti.field(ti.i32, shape=n + 1)     # (N+1,) i32, CSR row start per particle
         self.adj_other = ti.field(ti.i32, shape=e)          # (L,) i32, other end of each spring
-        self.adj_rest = ti.field(ti.f32, shape=e)           # (L,) f32, m, rest length
+        self.adj_kr = ti.field(ti.f32, shape=e)             # (L,) f32, N, stiffness x rest length
         self.adj_k = ti.field(ti.f32, shape=e)              # (L,) f32, N/m, stiffness (0 = pad)
         self.spring_ij = ti.Vector.field(2, ti.i32, shape=m)  # (M,) vec2 i32, the two particles
         self.spring_rest = ti.field(ti.f32, shape=m)        # (M,) f32, m
@@ -258,7 +258,7 @@ class ParticleModel:
         ce, used = self.capacity_entries, len(h.adj_other)
         self.adj_offset.from_numpy(_padded(h.adj_offset, cn + 1, np.int32, fill=used))
         self.adj_other.from_numpy(_padded(h.adj_other, ce, np.int32))
-        self.adj_rest.from_numpy(_padded(h.adj_rest, ce, np.float32))
+        self.adj_kr.from_numpy(_padded(h.adj_k * h.adj_rest, ce, np.float32))
         self.adj_k.from_numpy(_padded(h.adj_k, ce, np.float32))
         self.spring_ij.from_numpy(_padded(h.spring_ij, cm, np.int32))
         self.spring_rest.from_numpy(_padded(h.spring_rest, cm, np.float32, fill=1))

@@ -606,7 +606,7 @@ class KnitSim:
         pairs = m.pairs if n == m.particle_count else 0     # warm_up launches with n = 0
 
         def launch(s0, steps):
-            garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+            garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                              n, pairs, self.gravity, mat.damping, self.dt, decay,
                              self.plane0, self.plane1, self.plane_v, sim.collision_margin,
                              mat.friction, s0, 1.0 / self.substeps, steps,
@@ -627,7 +627,7 @@ class KnitSim:
         sc = h.sc if h.sc is not None else self._no_pairs()
 
         def launch(s0, steps):
-            hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_rest, m.adj_k,
+            hybrid_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                             h.floating, n, h.x_start, h.x_goal,
                             self.gravity, mat.damping, self.dt, decay,
                             self.plane0, self.plane1, self.plane_v, sim.collision_margin,

@@ -265,7 +265,7 @@ def test_csr_gather_matches_naive_per_spring_forces():
     h, x, v = model.host, model.positions(), model.velocities()
     g, c = np.array([0.3, -9.81, 0.1]), 3e-3
     gather_forces(model.x, model.v, model.inv_mass, model.adj_offset, model.adj_other,
-                  model.adj_rest, model.adj_k, model.particle_count, g, c, model.a)
+                  model.adj_kr, model.adj_k, model.particle_count, g, c, model.a)
     # f_i = [k (l - rest) + c (v_j - v_i).u] u, u = (x_j - x_i)/l; f_j = -f_i; a = g + F/m
     x, v = x.astype(np.float64), v.astype(np.float64)
     i, j = h.spring_ij[:, 0], h.spring_ij[:, 1]
@@ -427,7 +427,7 @@ def test_builder_csr_and_refill_invariants():
     model.refill(small)
     for mod in (model, fresh):
         mod.set_state(x=small.arrays().x * 1.01)  # stretched: nonzero forces
-        gather_forces(mod.x, mod.v, mod.inv_mass, mod.adj_offset, mod.adj_other, mod.adj_rest,
+        gather_forces(mod.x, mod.v, mod.inv_mass, mod.adj_offset, mod.adj_other, mod.adj_kr,
                       mod.adj_k, mod.particle_count, ZERO_G, 0.0, mod.a)
     assert np.array_equal(model.accelerations(), fresh.accelerations())
     assert np.abs(fresh.accelerations()).max() > 0

@@ -16,7 +16,7 @@ from ti_kernels.springs import particle_acceleration, vec3
 
 @ti.kernel
 def garment_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
-                     adj_other: ti.template(), adj_rest: ti.template(), adj_k: ti.template(),
+                     adj_other: ti.template(), adj_kr: ti.template(), adj_k: ti.template(),
                      n: ti.i32, pairs: ti.i32, gravity: vec3, damping: ti.f32, dt: ti.f32, decay: ti.f32,
                      plane0: ti.template(), plane1: ti.template(), plane_v: ti.template(),
                      margin: ti.f32, friction: ti.f32, s0: ti.i32, inv_total: ti.f32,
@@ -33,13 +33,13 @@ def garment_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                 collide_particle(i, alpha, x, v, v_pred, plane0, plane1, plane_v, margin,
                                  friction)
         for g in range(n - pairs):
-            kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+            kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                        gravity, damping, dt, decay, v, a)
 
 
 @ti.kernel
 def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
-                    adj_other: ti.template(), adj_rest: ti.template(), adj_k: ti.template(),
+                    adj_other: ti.template(), adj_kr: ti.template(), adj_k: ti.template(),
                     floating: ti.template(), n: ti.i32,
                     x_start: ti.template(), x_goal: ti.template(),
                     gravity: vec3, damping: ti.f32, dt: ti.f32, decay: ti.f32,
@@ -97,7 +97,7 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                 i = active[k]
             if floating[i] == 0:
                 acc = particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
-                                            adj_rest, adj_k, gravity, damping)
+                                            adj_kr, adj_k, gravity, damping)
                 if ti.static(self_collide):
                     if pair_count[i] > 0:
                         acc += inv_mass[i] * repulsion_force(i, x, v_pred, pair_count,

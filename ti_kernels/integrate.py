@@ -46,19 +46,19 @@ def kick(i, a_new, dt, decay, v, a):
 
 
 @ti.func
-def kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+def kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                gravity, damping, dt, decay, v, a):
     """Visit g of the kick loop over range(n - pairs): the pair g, g + pairs while
     g < pairs (ti_kernels.springs.pair_accelerations), else particle g + pairs."""
     if g < pairs:
         ap, aq = pair_accelerations(g, g + pairs, x, v_pred, inv_mass, adj_offset, adj_other,
-                                    adj_rest, adj_k, gravity, damping)
+                                    adj_kr, adj_k, gravity, damping)
         kick(g, ap, dt, decay, v, a)
         kick(g + pairs, aq, dt, decay, v, a)
     else:
         i = g + pairs
         kick(i, particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
-                                      adj_rest, adj_k, gravity, damping), dt, decay, v, a)
+                                      adj_kr, adj_k, gravity, damping), dt, decay, v, a)
 
 
 @ti.kernel
@@ -74,7 +74,7 @@ def advance_positions(x: ti.template(), v: ti.template(), a: ti.template(),
 @ti.kernel
 def gather_forces_update_velocities(x: ti.template(), v_pred: ti.template(),
                                     inv_mass: ti.template(), adj_offset: ti.template(),
-                                    adj_other: ti.template(), adj_rest: ti.template(),
+                                    adj_other: ti.template(), adj_kr: ti.template(),
                                     adj_k: ti.template(), n: ti.i32, gravity: vec3,
                                     damping: ti.f32, dt: ti.f32, decay: ti.f32,
                                     # outputs: v, a (in place)
@@ -82,7 +82,7 @@ def gather_forces_update_velocities(x: ti.template(), v_pred: ti.template(),
     """Forces at the new positions, then the Verlet kick and air decay (decay = exp(-c dt))."""
     for i in range(n):
         kick(i, particle_acceleration(i, x, v_pred, inv_mass, adj_offset, adj_other,
-                                      adj_rest, adj_k, gravity, damping), dt, decay, v, a)
+                                      adj_kr, adj_k, gravity, damping), dt, decay, v, a)
 
 
 @functools.lru_cache(maxsize=None)  # one kernel (and one compile) per constrain func
@@ -97,7 +97,7 @@ def make_verlet_substeps(constrain=None):
 
     @ti.kernel
     def verlet_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
-                        adj_other: ti.template(), adj_rest: ti.template(),
+                        adj_other: ti.template(), adj_kr: ti.template(),
                         adj_k: ti.template(), n: ti.i32, pairs: ti.i32, gravity: vec3,
                         damping: ti.f32, dt: ti.f32, decay: ti.f32, steps: ti.template(),
                         # outputs: x, v, a, v_pred (in place)
@@ -112,7 +112,7 @@ def make_verlet_substeps(constrain=None):
                     if inv_mass[i] > 0.0:
                         constrain(i, dt, x, v, v_pred)
             for g in range(n - pairs):
-                kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+                kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                            gravity, damping, dt, decay, v, a)
     return verlet_substeps
 

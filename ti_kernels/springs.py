@@ -9,7 +9,8 @@ momentum is conserved up to the rounding of the sums.
 Rows hold at least ROW_MIN (16) entries (short rows padded with zero self
 entries), so `row_force` sums the first ROW_MIN in a loop of fixed length,
 which LLVM vectorises with no scalar remainder (8 lanes, hardware gathers on
-the AVX-512 Xeons here), and only the rest in a loop of variable length. Most garment rows have 17 entries; summing all 17 in one variable loop
+the AVX-512 Xeons here), and only the rest in a loop of variable length.
+Most garment rows have 17 entries; summing all 17 in one variable loop
 (a vector body and a scalar remainder) cost 1.12x the fixed-length form
 (alternating rounds, the default sweater's substep).
 
@@ -30,56 +31,60 @@ ROW_MIN = 16    # every CSR row has at least this many entries (knit.particles.b
 
 
 @ti.func
-def spring_force(xi, xj, vi, vj, rest, k, damping):
+def spring_force(xi, xj, vi, vj, kr, k, damping):
     """Force (N) on particle i from a spring to j: Hooke plus a dashpot along the spring.
 
-    f_i = [k (l - rest) + damping (v_j - v_i).u] u, with u = (x_j - x_i) / l.
-    Written as a scalar times d = x_j - x_i so one sqrt and one division serve
-    both terms. l is floored at 1e-10 m so coincident particles give zero, not NaN.
+    f_i = [k (l - rest) + damping (v_j - v_i).u] u, with u = (x_j - x_i) / l,
+    written as s d with d = x_j - x_i and s = k + (damping (v_j - v_i).d / l - kr) / l,
+    kr = k rest (stored per CSR entry, from float64): one sqrt and one division
+    serve both terms, and the scalar takes three fused operations (this form
+    measured 0.96x the substep of k (1 - rest / l) + ..., alternating rounds;
+    float32 error the same, 2e-6 of a typical force). l is floored at 1e-10 m so
+    coincident particles give zero, not NaN.
     """
     d = xj - xi
     inv_l = 1.0 / ti.sqrt(ti.max(d.dot(d), 1e-20))
-    s = k * (1.0 - rest * inv_l) + damping * (vj - vi).dot(d) * (inv_l * inv_l)
+    s = k + inv_l * (damping * (vj - vi).dot(d) * inv_l - kr)
     return s * d
 
 
 @ti.func
-def row_force(xi, vi, x, v, lo, hi, adj_other, adj_rest, adj_k, damping):
+def row_force(xi, vi, x, v, lo, hi, adj_other, adj_kr, adj_k, damping):
     """Force (N) of the CSR entries [lo, hi) on a particle at xi, vi; hi - lo >= ROW_MIN."""
     f = vec3(0.0, 0.0, 0.0)
     for e in range(lo, lo + ROW_MIN):           # fixed length: vectorised, unrolled
         j = adj_other[e]
-        f += spring_force(xi, x[j], vi, v[j], adj_rest[e], adj_k[e], damping)
+        f += spring_force(xi, x[j], vi, v[j], adj_kr[e], adj_k[e], damping)
     for e in range(lo + ROW_MIN, hi):
         j = adj_other[e]
-        f += spring_force(xi, x[j], vi, v[j], adj_rest[e], adj_k[e], damping)
+        f += spring_force(xi, x[j], vi, v[j], adj_kr[e], adj_k[e], damping)
     return f
 
 
 @ti.func
-def particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+def particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                           gravity, damping):
     """a_i = g + F_i / m_i over particle i's CSR row (m/s^2); zero for a fixed particle."""
     acc = vec3(0.0, 0.0, 0.0)
     w = inv_mass[i]
     if w > 0.0:
-        f = row_force(x[i], v[i], x, v, adj_offset[i], adj_offset[i + 1], adj_other, adj_rest,
+        f = row_force(x[i], v[i], x, v, adj_offset[i], adj_offset[i + 1], adj_other, adj_kr,
                       adj_k, damping)
         acc = gravity + w * f
     return acc
 
 
 @ti.func
-def pair_accelerations(p, q, x, v, inv_mass, adj_offset, adj_other, adj_rest, adj_k,
+def pair_accelerations(p, q, x, v, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                        gravity, damping):
     """(a_p, a_q) of paired particles p and q (m/s^2), as particle_acceleration
     gives them: the last entry of both rows is their spring to each other (built
     so by knit.particles.build_csr), evaluated once; rows hold ROW_MIN + 1 or more."""
     xp, vp, xq, vq = x[p], v[p], x[q], v[q]
     hp = adj_offset[p + 1] - 1
-    f_pq = spring_force(xp, xq, vp, vq, adj_rest[hp], adj_k[hp], damping)
-    fp = row_force(xp, vp, x, v, adj_offset[p], hp, adj_other, adj_rest, adj_k, damping)
-    fq = row_force(xq, vq, x, v, adj_offset[q], adj_offset[q + 1] - 1, adj_other, adj_rest,
+    f_pq = spring_force(xp, xq, vp, vq, adj_kr[hp], adj_k[hp], damping)
+    fp = row_force(xp, vp, x, v, adj_offset[p], hp, adj_other, adj_kr, adj_k, damping)
+    fq = row_force(xq, vq, x, v, adj_offset[q], adj_offset[q + 1] - 1, adj_other, adj_kr,
                    adj_k, damping)
     ap, aq = vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0)
     if inv_mass[p] > 0.0:
@@ -91,11 +96,11 @@ def pair_accelerations(p, q, x, v, inv_mass, adj_offset, adj_other, adj_rest, ad
 
 @ti.kernel
 def gather_forces(x: ti.template(), v: ti.template(), inv_mass: ti.template(),
-                  adj_offset: ti.template(), adj_other: ti.template(), adj_rest: ti.template(),
+                  adj_offset: ti.template(), adj_other: ti.template(), adj_kr: ti.template(),
                   adj_k: ti.template(), n: ti.i32, gravity: vec3, damping: ti.f32,
                   # outputs
                   a: ti.template()):
     """a = g + F(x, v) / m for the first n particles; dashpots see the v passed in."""
     for i in range(n):
-        a[i] = particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_rest,
+        a[i] = particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_kr,
                                      adj_k, gravity, damping)
