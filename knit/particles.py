@@ -268,6 +268,15 @@ class ParticleModel:
         self.pairs = h.pairs
         self.a_source = None
 
+    def scale_stiffness(self, factor: float) -> None:
+        """Every spring `factor` times stiffer, rest lengths kept: the CSR's k and
+        k x rest together (the force gather reads both). The step is not
+        recomputed here: that is the caller's (knit.particles.stable_dt)."""
+        f = np.float32(factor)
+        for field in (self.adj_k, self.adj_kr):
+            field.from_numpy(field.to_numpy() * f)
+        self.a_source = None
+
     def set_state(self, x=None, v=None) -> None:
         """Overwrite positions (N, 3) m and/or velocities (N, 3) m/s from numpy."""
         for field, value in ((self.x, x), (self.v, v)):

@@ -25,9 +25,7 @@ def sim(ti_cpu, tmp_path, monkeypatch):
 def scale_stiffness(sim, factor):
     """The fault: every spring factor times stiffer, the step left as it was
     (what a stiffness slider would do without the bound recomputed)."""
-    m = sim.model
-    m.adj_k.from_numpy(m.adj_k.to_numpy() * np.float32(factor))
-    m.a_source = None
+    sim.model.scale_stiffness(factor)
 
 
 def test_a_stiffness_spike_is_rolled_back_and_recovered_at_a_smaller_step(sim, capsys):

@@ -328,6 +328,24 @@ def test_paired_gather_equals_the_particle_rows():
     np.testing.assert_allclose(paired, rows, rtol=0, atol=16 * EPS32 * np.abs(rows).max())
 
 
+def test_scale_stiffness_scales_every_spring_force_and_keeps_rest_lengths():
+    model = patch(rng=np.random.default_rng(10)).finalize()
+    perturb(model, np.random.default_rng(11), dx=1e-3)
+    forces = []
+    for factor in (1.0, 2.5):
+        model.scale_stiffness(factor)
+        gather_forces(model.x, model.v, model.inv_mass, model.adj_offset, model.adj_other,
+                      model.adj_kr, model.adj_k, model.particle_count, ZERO_G, 0.0, model.a)
+        forces.append(model.accelerations())
+    # Hooke's k (l - rest): every force 2.5x, none from a moved rest length
+    np.testing.assert_allclose(forces[1], 2.5 * forces[0], rtol=0,
+                               atol=1e-5 * np.abs(forces[0]).max())
+    model.set_state(x=model.host.x)            # at rest: no force, whatever the stiffness
+    gather_forces(model.x, model.v, model.inv_mass, model.adj_offset, model.adj_other,
+                  model.adj_kr, model.adj_k, model.particle_count, ZERO_G, 0.0, model.a)
+    assert np.abs(model.accelerations()).max() < 1e-3 * np.abs(forces[1]).max()
+
+
 @ti.func
 def floor_contact(i, dt, x, v, v_pred):
     """Inelastic floor at y = 0: the shape of a body-collision `constrain` func."""
