@@ -915,6 +915,7 @@ def build_adaptive_cuboid(remesher: "GarmentRemesher", g: Garment, mesh: Adaptiv
     b.add_particles(P if positions is None else positions, floor_masses(mass, floor))
     for i, j, r, k, kd in springs:
         b.add_springs(i, j, r, k, kd)
+    b.pair_layers(nv)          # inner i and outer nv + i, as knit.cuboid pairs them
     return b
 
 

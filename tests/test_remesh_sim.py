@@ -36,6 +36,7 @@ def test_remesh_refills_in_place_keeps_mass_and_substeps(remeshed):
     a = sim.builder.arrays()
     assert sim.mesh is not None and sim.vertex_count == sim.mesh.vertex_count
     assert sim.particle_count == 2 * sim.vertex_count and len(sim.rest_x) == sim.particle_count
+    assert sim.model.pairs == sim.vertex_count         # the layers paired for the force gather
     assert (id(sim.model.x), id(sim.model.adj_k), id(sim.layers.dyn_G)) == before["fields"]
     assert (sim.model.capacity_particles, sim.model.capacity_springs) == before["capacity"]
     assert abs(a.mass.sum() - before["mass"]) <= 1e-3 * before["mass"]          # 0.1 %
