@@ -58,8 +58,8 @@ class ParticleArrays:
 # Every CSR row holds at least this many entries: shorter rows, empty ones too,
 # get zero-stiffness self entries (other = i, rest 0, k 0: exactly zero force).
 # The force gather sums the first ROW_MIN entries of a row in a loop of fixed
-# length (ti_kernels.springs.row_force), which LLVM vectorises and unrolls; it
-# relies on this padding. A paired particle's row (ParticleSystemBuilder.
+# length (ti_kernels.springs.row_force), which LLVM vectorises with no scalar
+# remainder; it relies on this padding. A paired particle's row (ParticleSystemBuilder.
 # pair_layers) holds ROW_MIN + 1 or more: its pair spring comes last.
 # (ROW_MIN itself is defined beside the gather, in ti_kernels.springs.)
 

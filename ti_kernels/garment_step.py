@@ -17,7 +17,8 @@ from ti_kernels.springs import particle_acceleration, vec3
 @ti.kernel
 def garment_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                      adj_other: ti.template(), adj_kr: ti.template(), adj_k: ti.template(),
-                     n: ti.i32, pairs: ti.i32, gravity: vec3, damping: ti.f32, dt: ti.f32, decay: ti.f32,
+                     n: ti.i32, pairs: ti.i32, gravity: vec3, damping: ti.f32, dt: ti.f32,
+                     decay: ti.f32,
                      plane0: ti.template(), plane1: ti.template(), plane_v: ti.template(),
                      margin: ti.f32, friction: ti.f32, s0: ti.i32, inv_total: ti.f32,
                      steps: ti.template(),
