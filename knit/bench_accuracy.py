@@ -462,9 +462,8 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
     peer_rounds rounds; the median round's ratio."""
     from knit.bench import _timed, run_peer_process
     n_p, n_sub = full_auto.particle_count, full_auto.substeps
-    rounds = []
+    rounds, per_batch = [], 2 if plan.quick else 3
     for _ in range(plan.peer_rounds):
-        per_batch = 2 if plan.quick else 3
         t = _timed(full_auto.step, per_batch)
         peer = run_peer_process(n_p, arch, repeats=per_batch * n_sub)  # as many substeps
         ours = t * 1e9 / (n_p * n_sub)
@@ -477,7 +476,7 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
             "peer_ns_per_particle_substep": mid["peer"]["ns_per_particle_substep"],
             "ratio_core_over_peer": mid["ratio"],
             "method": f"full physics at the automatic step timed (best of 3 batches of "
-                      f"{2 if plan.quick else 3} frames), then the peer in a fresh process "
+                      f"{per_batch} frames), then the peer in a fresh process "
                       f"(best of 3 batches of as many substeps); {plan.peer_rounds} round(s), "
                       f"median ratio",
             "rounds": [{k: r[k] for k in ("ratio", "ms_per_frame", "ns_per_particle_substep")}

@@ -238,7 +238,6 @@ class ParticleModel:
         self.spring_kind = ti.field(ti.i32, shape=m)        # (M,) i32, SpringType
         self.particle_count = 0
         self.spring_count = 0
-        self.pairs = 0            # particles g and g + pairs are paired (build_csr)
         self.host: ParticleArrays | None = None
         self.a_source = None  # (gravity, damping) a was computed with; None = stale
 
@@ -265,8 +264,12 @@ class ParticleModel:
         self.spring_k.from_numpy(_padded(h.spring_k, cm, np.float32))
         self.spring_kind.from_numpy(_padded(h.spring_kind, cm, np.int32))
         self.particle_count, self.spring_count, self.host = n, m, h
-        self.pairs = h.pairs
         self.a_source = None
+
+    @property
+    def pairs(self) -> int:
+        """Particles g and g + pairs (g < pairs) are paired (build_csr); 0 before a refill."""
+        return self.host.pairs if self.host is not None else 0
 
     def scale_stiffness(self, factor: float) -> None:
         """Every spring `factor` times stiffer, rest lengths kept: the CSR's k and

@@ -52,7 +52,7 @@ def spring_force(xi, xj, vi, vj, kr, k, damping):
 def row_force(xi, vi, x, v, lo, hi, adj_other, adj_kr, adj_k, damping):
     """Force (N) of the CSR entries [lo, hi) on a particle at xi, vi; hi - lo >= ROW_MIN."""
     f = vec3(0.0, 0.0, 0.0)
-    for e in range(lo, lo + ROW_MIN):           # fixed length: vectorised, unrolled
+    for e in range(lo, lo + ROW_MIN):           # fixed length: vectorised, no scalar remainder
         j = adj_other[e]
         f += spring_force(xi, x[j], vi, v[j], adj_kr[e], adj_k[e], damping)
     for e in range(lo + ROW_MIN, hi):
