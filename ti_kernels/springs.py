@@ -37,10 +37,13 @@ def spring_force(xi, xj, vi, vj, kr, k, damping):
     f_i = [k (l - rest) + damping (v_j - v_i).u] u, with u = (x_j - x_i) / l,
     written as s d with d = x_j - x_i and s = k + (damping (v_j - v_i).d / l - kr) / l,
     kr = k rest (stored per CSR entry, from float64): one sqrt and one division
-    serve both terms, and the scalar takes three fused operations (this form
-    measured 0.96x the substep of k (1 - rest / l) + ..., alternating rounds;
-    float32 error the same, 2e-6 of a typical force). l is floored at 1e-10 m so
-    coincident particles give zero, not NaN.
+    serve both terms, and the scalar takes five operations (this form measured
+    0.96x the substep of k (1 - rest / l) + ..., alternating rounds; float32
+    error the same, 2e-6 of a typical force). None is fused: Taichi 1.7's
+    optimised IR carries no `contract` flag and its CPU code generator keeps
+    LLVM's default fusion setting, which needs one, so a spring costs about 30
+    vector operations beside its two 3-component gathers. l is floored at 1e-10 m so coincident
+    particles give zero, not NaN.
     """
     d = xj - xi
     inv_l = 1.0 / ti.sqrt(ti.max(d.dot(d), 1e-20))
