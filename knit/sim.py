@@ -31,7 +31,7 @@ from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
 from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, select_contacts
-from ti_kernels.garment_step import garment_substeps, hybrid_substeps
+from ti_kernels.garment_step import from_padded, garment_substeps, hybrid_substeps, to_padded
 from ti_kernels.self_collision import extra_stiffness
 
 UNROLL = 4   # substeps per kernel launch
@@ -184,6 +184,12 @@ class KnitSim:
         self.plane1 = ti.Vector.field(4, ti.f32, shape=cap)
         self.plane_v = ti.Vector.field(3, ti.f32, shape=cap)
         self.integrator = Integrator()
+        # full physics runs its substeps on padded copies of x and v_pred, (N,) vec4
+        # (m, m/s; 4th component 0): 16-byte particles for the force gathers
+        # (ti_kernels.springs.load3); copied in and out around a frame's substeps
+        self.padded = True
+        self.x4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
+        self.v_pred4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
         self.pose_offset = np.zeros((self.avatar.bone_count, 3))  # rad, added to the clip pose
@@ -571,7 +577,12 @@ class KnitSim:
         if hybrid:
             self._hybrid_substeps(decay)
             return t_contacts
-        self._run_substeps(self._full_launch(m.particle_count, decay))
+        n = m.particle_count
+        if self.padded:
+            to_padded(m.x, n, self.x4)     # v_pred needs no copy: the first drift writes it
+        self._run_substeps(self._full_launch(n, decay))
+        if self.padded:
+            from_padded(self.x4, self.v_pred4, n, m.x, m.v_pred)
         return t_contacts
 
     def _hybrid_substeps(self, decay: float):
@@ -605,12 +616,14 @@ class KnitSim:
 
         pairs = m.pairs if n == m.particle_count else 0     # warm_up launches with n = 0
 
+        x, v_pred = (self.x4, self.v_pred4) if self.padded else (m.x, m.v_pred)
+
         def launch(s0, steps):
             garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                              n, pairs, self.gravity, mat.damping, self.dt, decay,
                              self.plane0, self.plane1, self.plane_v, sim.collision_margin,
                              mat.friction, s0, 1.0 / self.substeps, steps,
-                             m.x, m.v, m.a, m.v_pred)
+                             x, m.v, m.a, v_pred)
         return launch
 
     def _hybrid_loop(self) -> tuple[bool, bool, int]:
@@ -645,6 +658,9 @@ class KnitSim:
         window then opens without its first frames pausing (on the CPU a
         cached kernel is still compiled by LLVM when a process first runs it)."""
         self._contacts(0)
+        m = self.model
+        to_padded(m.x, 0, self.x4)
+        from_padded(self.x4, self.v_pred4, 0, m.x, m.v_pred)
         launch = self._full_launch(0, 1.0)
         for k in self._launch_steps():
             launch(0, k)

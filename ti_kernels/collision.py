@@ -13,6 +13,7 @@ import numpy as np
 import taichi as ti
 
 from ti_kernels.body_sdf import round_cone_eval, round_cone_sdf
+from ti_kernels.springs import load3, store3
 
 
 @ti.func
@@ -155,7 +156,7 @@ def collide_particle(i, alpha, x, v, v_pred, plane0: ti.template(), plane1: ti.t
         q0 = plane0[i, c]
         if q0[3] > -1e8:                                   # a plane this frame
             q1 = plane1[i, c]
-            xi = x[i]
+            xi = load3(x, i)
             s0 = q0[0] * xi[0] + q0[1] * xi[1] + q0[2] * xi[2] - q0[3]
             s1 = q1[0] * xi[0] + q1[1] * xi[1] + q1[2] * xi[2] - q1[3]
             if s0 + alpha * (s1 - s0) <= gap:              # else: out of reach
@@ -163,11 +164,12 @@ def collide_particle(i, alpha, x, v, v_pred, plane0: ti.template(), plane1: ti.t
                 nrm = ti.Vector([q[0], q[1], q[2]])
                 inv = 1.0 / ti.max(nrm.norm(), 1e-12)      # a lerped normal is short
                 nrm *= inv
-                d = nrm.dot(x[i]) - q[3] * inv
+                d = nrm.dot(load3(x, i)) - q[3] * inv
                 if d < margin:
-                    x[i] += (margin - d) * nrm
+                    store3(x, i, load3(x, i) + (margin - d) * nrm)
                     v[i] = contact_velocity(v[i], plane_v[i, c], nrm, friction)
-                    v_pred[i] = contact_velocity(v_pred[i], plane_v[i, c], nrm, friction)
+                    store3(v_pred, i, contact_velocity(load3(v_pred, i), plane_v[i, c], nrm,
+                                                       friction))
 
 
 @ti.kernel

@@ -11,7 +11,7 @@ import taichi as ti
 from ti_kernels.collision import collide_particle
 from ti_kernels.integrate import drift, kick, kick_visit
 from ti_kernels.self_collision import repulsion_force
-from ti_kernels.springs import particle_acceleration, vec3
+from ti_kernels.springs import load3, particle_acceleration, store3, vec3
 
 
 @ti.kernel
@@ -104,3 +104,22 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                         acc += inv_mass[i] * repulsion_force(i, x, v_pred, pair_count,
                                                              pair_other, sc_thickness, sc_k, 0.0)
                 kick(i, acc, dt, decay, v, a)
+
+
+@ti.kernel
+def to_padded(x: ti.template(), n: ti.i32,
+              # outputs
+              x4: ti.template()):
+    """x4[i] = (x[i], 0) for the first n particles (garment_substeps on padded fields)."""
+    for i in range(n):
+        store3(x4, i, x[i])
+
+
+@ti.kernel
+def from_padded(x4: ti.template(), v_pred4: ti.template(), n: ti.i32,
+                # outputs
+                x: ti.template(), v_pred: ti.template()):
+    """x[i], v_pred[i] = the first three components of x4[i], v_pred4[i]."""
+    for i in range(n):
+        x[i] = load3(x4, i)
+        v_pred[i] = load3(v_pred4, i)

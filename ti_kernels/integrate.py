@@ -27,15 +27,15 @@ import functools
 
 import taichi as ti
 
-from ti_kernels.springs import pair_accelerations, particle_acceleration, vec3
+from ti_kernels.springs import load3, pair_accelerations, particle_acceleration, store3, vec3
 
 
 @ti.func
 def drift(i, x, v, a, inv_mass, dt, v_pred):
     """Particle i: x += v dt + a dt^2/2 (paper eq. 5) unless fixed; v_pred = v + a dt."""
     if inv_mass[i] > 0.0:
-        x[i] += v[i] * dt + a[i] * (0.5 * dt * dt)
-    v_pred[i] = v[i] + a[i] * dt
+        store3(x, i, load3(x, i) + v[i] * dt + a[i] * (0.5 * dt * dt))
+    store3(v_pred, i, v[i] + a[i] * dt)
 
 
 @ti.func

@@ -30,6 +30,34 @@ vec3 = ti.types.vector(3, ti.f32)
 ROW_MIN = 16    # every CSR row has at least this many entries (knit.particles.build_csr)
 
 
+# Positions and predicted velocities may live in vec3 fields or in vec4 fields
+# whose 4th component is padding: knit.sim's full-physics substeps run on vec4
+# copies, so a 16-byte particle never straddles a cache line in the force
+# loop's gathers. The default sweater's substep measured 0.965x its vec3 form
+# (20 alternating rounds from one saved state, bit for bit the same results),
+# whole frames 0.967x and 0.987x (24 and 16 rounds of 3 frames). Kernels read
+# and write them through load3 / store3, the plain access for a vec3 field.
+@ti.func
+def load3(f: ti.template(), i):
+    """f[i] as a vec3, for a vec3 or a padded vec4 field."""
+    r = vec3(0.0, 0.0, 0.0)
+    if ti.static(f.n == 3):
+        r = f[i]
+    else:
+        w = f[i]
+        r = vec3(w[0], w[1], w[2])
+    return r
+
+
+@ti.func
+def store3(f: ti.template(), i, value):
+    """f[i] = value (a vec3), for a vec3 or a padded vec4 field (padding 0)."""
+    if ti.static(f.n == 3):
+        f[i] = value
+    else:
+        f[i] = ti.Vector([value[0], value[1], value[2], 0.0])
+
+
 @ti.func
 def spring_force(xi, xj, vi, vj, kr, k, damping):
     """Force (N) on particle i from a spring to j: Hooke plus a dashpot along the spring.
@@ -57,10 +85,10 @@ def row_force(xi, vi, x, v, lo, hi, adj_other, adj_kr, adj_k, damping):
     f = vec3(0.0, 0.0, 0.0)
     for e in range(lo, lo + ROW_MIN):           # fixed length: vectorised, no scalar remainder
         j = adj_other[e]
-        f += spring_force(xi, x[j], vi, v[j], adj_kr[e], adj_k[e], damping)
+        f += spring_force(xi, load3(x, j), vi, load3(v, j), adj_kr[e], adj_k[e], damping)
     for e in range(lo + ROW_MIN, hi):
         j = adj_other[e]
-        f += spring_force(xi, x[j], vi, v[j], adj_kr[e], adj_k[e], damping)
+        f += spring_force(xi, load3(x, j), vi, load3(v, j), adj_kr[e], adj_k[e], damping)
     return f
 
 
@@ -71,8 +99,8 @@ def particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_kr, adj_
     acc = vec3(0.0, 0.0, 0.0)
     w = inv_mass[i]
     if w > 0.0:
-        f = row_force(x[i], v[i], x, v, adj_offset[i], adj_offset[i + 1], adj_other, adj_kr,
-                      adj_k, damping)
+        f = row_force(load3(x, i), load3(v, i), x, v, adj_offset[i], adj_offset[i + 1],
+                      adj_other, adj_kr, adj_k, damping)
         acc = gravity + w * f
     return acc
 
@@ -83,7 +111,7 @@ def pair_accelerations(p, q, x, v, inv_mass, adj_offset, adj_other, adj_kr, adj_
     """(a_p, a_q) of paired particles p and q (m/s^2), as particle_acceleration
     gives them: the last entry of both rows is their spring to each other (built
     so by knit.particles.build_csr), evaluated once; rows hold ROW_MIN + 1 or more."""
-    xp, vp, xq, vq = x[p], v[p], x[q], v[q]
+    xp, vp, xq, vq = load3(x, p), load3(v, p), load3(x, q), load3(v, q)
     hp = adj_offset[p + 1] - 1
     f_pq = spring_force(xp, xq, vp, vq, adj_kr[hp], adj_k[hp], damping)
     fp = row_force(xp, vp, x, v, adj_offset[p], hp, adj_other, adj_kr, adj_k, damping)
