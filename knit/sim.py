@@ -31,7 +31,8 @@ from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
 from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, select_contacts
-from ti_kernels.garment_step import from_padded, garment_substeps, hybrid_substeps, to_padded
+from ti_kernels.garment_step import (blocked_substeps, from_padded, garment_substeps,
+                                    hybrid_substeps, to_padded)
 from ti_kernels.self_collision import extra_stiffness
 
 UNROLL = 4   # substeps per kernel launch
@@ -190,6 +191,14 @@ class KnitSim:
         self.padded = True
         self.x4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
         self.v_pred4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
+        # and visits the particles of alike CSR rows a block at a time
+        # (knit.particles.Blocks), reading SoA copies of x and v_pred, (N,) vec3
+        # (ti_kernels.garment_step.blocked_substeps); False: one particle at a time
+        self.blocked = True
+        self.xs = ti.Vector.field(3, ti.f32, shape=self.model.capacity_particles,
+                                  layout=ti.Layout.SOA)
+        self.v_preds = ti.Vector.field(3, ti.f32, shape=self.model.capacity_particles,
+                                       layout=ti.Layout.SOA)
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
         self.pose_offset = np.zeros((self.avatar.bone_count, 3))  # rad, added to the clip pose
@@ -617,6 +626,20 @@ class KnitSim:
         pairs = m.pairs if n == m.particle_count else 0     # warm_up launches with n = 0
 
         x, v_pred = (self.x4, self.v_pred4) if self.padded else (m.x, m.v_pred)
+        if self.blocked:
+            b = m.blocks
+            counts = (len(b.start), len(b.pair), len(b.single)) if n else (0, 0, 0)
+
+            def launch(s0, steps):
+                blocked_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
+                                 m.blk_start, m.blk_first, m.blk_last, m.blk_offset, m.ell_kr, m.blk_k,
+                                 m.irr_pair, m.irr_single, m.irr_offset, m.irr_other,
+                                 m.irr_kr, m.irr_k, n, pairs, *counts,
+                                 self.gravity, mat.damping, self.dt, decay,
+                                 self.plane0, self.plane1, self.plane_v, sim.collision_margin,
+                                 mat.friction, s0, 1.0 / self.substeps, steps,
+                                 x, m.v, m.a, v_pred, self.xs, self.v_preds)
+            return launch
 
         def launch(s0, steps):
             garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,

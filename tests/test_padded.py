@@ -1,5 +1,6 @@
 """Full physics on padded (vec4) copies of x and v_pred (knit.sim, ti_kernels.springs.load3):
-the same numbers as on the model's vec3 fields, bit for bit."""
+the same numbers as on the model's vec3 fields, bit for bit (the per-particle
+gather; the blocked one, which sums in another order, is tests/test_blocks.py's)."""
 import numpy as np
 import pytest
 
@@ -11,7 +12,7 @@ FRAMES = 4
 def _run(scene_path, padded):
     from knit.sim import KnitSim
     sim = KnitSim(load_scene(scene_path), "walk", ratios=(1.0, 0.0, 0.0))
-    sim.padded = padded
+    sim.padded, sim.blocked = padded, False
     for _ in range(FRAMES):
         sim.step()
     m = sim.model
@@ -29,4 +30,4 @@ def test_padded_substeps_equal_the_vec3_ones_bit_for_bit(ti_cpu, coarse_scene):
 def test_a_new_sim_runs_padded(ti_cpu, coarse_scene):
     from knit.sim import KnitSim
     sim = KnitSim(load_scene(coarse_scene), "walk", ratios=(1.0, 0.0, 0.0))
-    assert sim.padded and sim.x4.n == 4 and sim.x4.shape[0] == sim.model.capacity_particles
+    assert sim.padded and sim.blocked and sim.x4.n == 4 and sim.x4.shape[0] == sim.model.capacity_particles

@@ -11,7 +11,8 @@ import taichi as ti
 from ti_kernels.collision import collide_particle
 from ti_kernels.integrate import drift, kick, kick_visit
 from ti_kernels.self_collision import repulsion_force
-from ti_kernels.springs import load3, particle_acceleration, store3, vec3
+from ti_kernels.springs import (LANES, block_forces, load3, pair_row_accelerations,
+                               particle_acceleration, row_acceleration, store3, vec3)
 
 
 @ti.kernel
@@ -29,13 +30,84 @@ def garment_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
     for u in ti.static(range(steps)):
         alpha = (s0 + u + 1) * inv_total
         for i in range(n):
-            drift(i, x, v, a, inv_mass, dt, v_pred)
-            if inv_mass[i] > 0.0:
-                collide_particle(i, alpha, x, v, v_pred, plane0, plane1, plane_v, margin,
-                                 friction)
+            drift_collide(i, alpha, x, v, a, inv_mass, dt, plane0, plane1, plane_v, margin,
+                          friction, v_pred)
         for g in range(n - pairs):
             kick_visit(g, pairs, x, v_pred, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                        gravity, damping, dt, decay, v, a)
+
+
+@ti.func
+def drift_collide(i, alpha, x, v, a, inv_mass, dt, plane0: ti.template(),
+                  plane1: ti.template(), plane_v: ti.template(), margin, friction, v_pred):
+    """Particle i's drift (ti_kernels.integrate.drift), then its body collision at
+    frame fraction alpha (ti_kernels.collision.collide_particle)."""
+    drift(i, x, v, a, inv_mass, dt, v_pred)
+    if inv_mass[i] > 0.0:
+        collide_particle(i, alpha, x, v, v_pred, plane0, plane1, plane_v, margin, friction)
+
+
+@ti.kernel
+def blocked_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
+                     adj_other: ti.template(), adj_kr: ti.template(), adj_k: ti.template(),
+                     blk_start: ti.template(), blk_first: ti.template(), blk_last: ti.template(),
+                     blk_offset: ti.template(), ell_kr: ti.template(), blk_k: ti.template(),
+                     irr_pair: ti.template(), irr_single: ti.template(),
+                     irr_offset: ti.template(), irr_other: ti.template(),
+                     irr_kr: ti.template(), irr_k: ti.template(),
+                     n: ti.i32, pairs: ti.i32, n_blocks: ti.i32, n_pair: ti.i32,
+                     n_single: ti.i32, gravity: vec3, damping: ti.f32, dt: ti.f32,
+                     decay: ti.f32,
+                     plane0: ti.template(), plane1: ti.template(), plane_v: ti.template(),
+                     margin: ti.f32, friction: ti.f32, s0: ti.i32, inv_total: ti.f32,
+                     steps: ti.template(),
+                     # outputs: x, v, a, v_pred (in place); xs, v_preds: SoA copies of x, v_pred
+                     x: ti.template(), v: ti.template(), a: ti.template(), v_pred: ti.template(),
+                     xs: ti.template(), v_preds: ti.template()):
+    """`garment_substeps` with the particles of the blocks (knit.particles.Blocks)
+    visited a block at a time (ti_kernels.springs.block_forces, reading the SoA
+    copies xs and v_preds the drift loop writes); those outside the blocks as
+    there, by pair where both of a pair are outside (irr_pair), else one by one
+    (irr_single), their rows read from the copies in visit order (irr_offset,
+    irr_other, irr_kr, irr_k). Blocks and the rest are two loops: one loop
+    over both cost more (alternating rounds). The default sweater's substep:
+    0.82x garment_substeps (24 alternating rounds of 40 substeps from one
+    saved state, AMD EPYC, 2 cores), its blocks 83 % of the particles; the
+    same with the rest also on SoA fields 1.00x (their gathers touch three
+    cache lines a neighbour), with v_pred on SoA only 0.83x."""
+    for u in ti.static(range(steps)):
+        alpha = (s0 + u + 1) * inv_total
+        for i in range(n):
+            drift_collide(i, alpha, x, v, a, inv_mass, dt, plane0, plane1, plane_v, margin,
+                          friction, v_pred)
+            xs[i] = load3(x, i)
+            v_preds[i] = load3(v_pred, i)
+        for t in range(n_blocks):
+            fx, fy, fz = block_forces(t, xs, v_preds, blk_start, blk_offset, ell_kr, blk_k,
+                                      damping)
+            b = blk_start[t]
+            for l in range(blk_first[t], blk_last[t]):      # the block's own lanes
+                i = b + l
+                acc = vec3(0.0, 0.0, 0.0)
+                w = inv_mass[i]
+                if w > 0.0:
+                    acc = gravity + w * vec3(fx[l], fy[l], fz[l])
+                kick(i, acc, dt, decay, v, a)
+        for t in range(n_pair + n_single):
+            if t < n_pair:
+                p = irr_pair[t]
+                ap, aq = pair_row_accelerations(p, p + pairs, irr_offset[2 * t],
+                                                irr_offset[2 * t + 1], irr_offset[2 * t + 1],
+                                                irr_offset[2 * t + 2], x, v_pred, inv_mass,
+                                                irr_other, irr_kr, irr_k, gravity, damping)
+                kick(p, ap, dt, decay, v, a)
+                kick(p + pairs, aq, dt, decay, v, a)
+            else:
+                i = irr_single[t - n_pair]
+                r = n_pair + t
+                kick(i, row_acceleration(i, irr_offset[r], irr_offset[r + 1], x, v_pred,
+                                         inv_mass, irr_other, irr_kr, irr_k, gravity, damping),
+                     dt, decay, v, a)
 
 
 @ti.kernel

@@ -28,6 +28,8 @@ import taichi as ti
 vec3 = ti.types.vector(3, ti.f32)
 
 ROW_MIN = 16    # every CSR row has at least this many entries (knit.particles.build_csr)
+SLOTS = ROW_MIN + 1     # entries of a paired particle's row in a block (knit.particles.Blocks)
+LANES = 16      # particles a block visits together: LLVM vectorises a loop of 16 or more
 
 
 # Positions and predicted velocities may live in vec3 fields or in vec4 fields
@@ -96,11 +98,18 @@ def row_force(xi, vi, x, v, lo, hi, adj_other, adj_kr, adj_k, damping):
 def particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_kr, adj_k,
                           gravity, damping):
     """a_i = g + F_i / m_i over particle i's CSR row (m/s^2); zero for a fixed particle."""
+    return row_acceleration(i, adj_offset[i], adj_offset[i + 1], x, v, inv_mass, adj_other,
+                            adj_kr, adj_k, gravity, damping)
+
+
+@ti.func
+def row_acceleration(i, lo, hi, x, v, inv_mass, adj_other, adj_kr, adj_k, gravity, damping):
+    """particle_acceleration with particle i's row the entries [lo, hi) of a CSR."""
     acc = vec3(0.0, 0.0, 0.0)
     w = inv_mass[i]
     if w > 0.0:
-        f = row_force(load3(x, i), load3(v, i), x, v, adj_offset[i], adj_offset[i + 1],
-                      adj_other, adj_kr, adj_k, damping)
+        f = row_force(load3(x, i), load3(v, i), x, v, lo, hi, adj_other, adj_kr, adj_k,
+                      damping)
         acc = gravity + w * f
     return acc
 
@@ -111,12 +120,21 @@ def pair_accelerations(p, q, x, v, inv_mass, adj_offset, adj_other, adj_kr, adj_
     """(a_p, a_q) of paired particles p and q (m/s^2), as particle_acceleration
     gives them: the last entry of both rows is their spring to each other (built
     so by knit.particles.build_csr), evaluated once; rows hold ROW_MIN + 1 or more."""
+    return pair_row_accelerations(p, q, adj_offset[p], adj_offset[p + 1], adj_offset[q],
+                                  adj_offset[q + 1], x, v, inv_mass, adj_other, adj_kr, adj_k,
+                                  gravity, damping)
+
+
+@ti.func
+def pair_row_accelerations(p, q, lo_p, hi_p, lo_q, hi_q, x, v, inv_mass, adj_other, adj_kr,
+                           adj_k, gravity, damping):
+    """pair_accelerations with the rows of p and q the entries [lo_p, hi_p) and
+    [lo_q, hi_q) of a CSR."""
     xp, vp, xq, vq = load3(x, p), load3(v, p), load3(x, q), load3(v, q)
-    hp = adj_offset[p + 1] - 1
+    hp = hi_p - 1
     f_pq = spring_force(xp, xq, vp, vq, adj_kr[hp], adj_k[hp], damping)
-    fp = row_force(xp, vp, x, v, adj_offset[p], hp, adj_other, adj_kr, adj_k, damping)
-    fq = row_force(xq, vq, x, v, adj_offset[q], adj_offset[q + 1] - 1, adj_other, adj_kr,
-                   adj_k, damping)
+    fp = row_force(xp, vp, x, v, lo_p, hp, adj_other, adj_kr, adj_k, damping)
+    fq = row_force(xq, vq, x, v, lo_q, hi_q - 1, adj_other, adj_kr, adj_k, damping)
     ap, aq = vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0)
     if inv_mass[p] > 0.0:
         ap = gravity + inv_mass[p] * (fp + f_pq)
@@ -135,3 +153,32 @@ def gather_forces(x: ti.template(), v: ti.template(), inv_mass: ti.template(),
     for i in range(n):
         a[i] = particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_kr,
                                      adj_k, gravity, damping)
+
+
+@ti.func
+def block_forces(t, x, v, blk_start: ti.template(), blk_offset: ti.template(),
+                 ell_kr: ti.template(), blk_k: ti.template(), damping):
+    """Spring forces (N) on the LANES particles of block t (knit.particles.Blocks),
+    as three local vectors of LANES (x, y and z components).
+
+    The block's particles i = start + l have alike rows: entry s is a spring to
+    i + offset[s], with k x rest and k in block-major arrays (ell_kr[t, s, l],
+    blk_k[t, s]: a block's are one stretch of memory). So across the lane loop every load is at consecutive
+    addresses, and with x and v in SoA fields (ti.Layout.SOA) LLVM vectorises
+    that loop over the 16 lanes with plain vector loads, where the CSR row
+    (row_force) gathers each neighbour's components one by one. Each lane
+    sums its SLOTS springs in row order, its pair spring included (evaluated
+    by both ends, as every other spring)."""
+    b = blk_start[t]
+    fx = ti.Vector([0.0] * LANES)
+    fy = ti.Vector([0.0] * LANES)
+    fz = ti.Vector([0.0] * LANES)
+    for l in range(LANES):                      # fixed length: vectorised across particles
+        i = b + l
+        xi, vi = x[i], v[i]
+        f = vec3(0.0, 0.0, 0.0)
+        for s in ti.static(range(SLOTS)):
+            j = i + blk_offset[t, s]
+            f += spring_force(xi, x[j], vi, v[j], ell_kr[t, s, l], blk_k[t, s], damping)
+        fx[l], fy[l], fz[l] = f[0], f[1], f[2]
+    return fx, fy, fz
