@@ -350,6 +350,7 @@ class ParticleModel:
         self.blk_k = ti.field(ti.f32, shape=(cb, SLOTS))     # (R, SLOTS) f32, N/m: entry s's k
         self.irr_pair = ti.field(ti.i32, shape=n)            # (Q,) i32, pairs outside the blocks
         self.irr_single = ti.field(ti.i32, shape=n)          # (S,) i32, the other particles outside
+        self.halo = ti.field(ti.u8, shape=n)     # (N,) u8, 1: outside the blocks or a neighbour of one
         # the rows of the particles outside the blocks, copied in visit order (pair
         # g's rows, then g + pairs's, for each of irr_pair; then irr_single's), so
         # the visits read them as one stream: (2Q + S + 1,) i32 row starts, then
@@ -416,6 +417,10 @@ class ParticleModel:
         self.irr_k.from_numpy(_padded(h.adj_k[src], ce, np.float32))
         self.irr_pair.from_numpy(_padded(b.pair, cn, np.int32))
         self.irr_single.from_numpy(_padded(b.single, cn, np.int32))
+        halo = np.zeros(cn, np.uint8)
+        halo[rows] = 1
+        halo[h.adj_other[src]] = 1
+        self.halo.from_numpy(halo)
         self.blocks = b
 
     @property

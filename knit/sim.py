@@ -31,8 +31,8 @@ from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
 from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, select_contacts
-from ti_kernels.garment_step import (blocked_substeps, from_padded, garment_substeps,
-                                    hybrid_substeps, to_padded)
+from ti_kernels.garment_step import (blocked_substeps, copy_out, garment_substeps,
+                                    hybrid_substeps, copy_in)
 from ti_kernels.self_collision import extra_stiffness
 
 UNROLL = 4   # substeps per kernel launch
@@ -185,16 +185,18 @@ class KnitSim:
         self.plane1 = ti.Vector.field(4, ti.f32, shape=cap)
         self.plane_v = ti.Vector.field(3, ti.f32, shape=cap)
         self.integrator = Integrator()
-        # full physics runs its substeps on padded copies of x and v_pred, (N,) vec4
-        # (m, m/s; 4th component 0): 16-byte particles for the force gathers
-        # (ti_kernels.springs.load3); copied in and out around a frame's substeps
+        # full physics runs its substeps on working copies of x and v_pred, copied in
+        # and out around a frame's substeps (_working): blocked (the default), on
+        # SoA fields, (N,) vec3 (m, m/s), visiting the particles of alike CSR rows
+        # a block at a time (knit.particles.Blocks, ti_kernels.garment_step.
+        # blocked_substeps), the rest one by one, their neighbours read from the
+        # padded copies; not blocked, one by one on the padded copies, (N,) vec4
+        # (4th component 0: 16-byte particles for the gathers, ti_kernels.springs.
+        # load3), or with padded False on the model's own vec3 fields
+        self.blocked = True
         self.padded = True
         self.x4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
         self.v_pred4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
-        # and visits the particles of alike CSR rows a block at a time
-        # (knit.particles.Blocks), reading SoA copies of x and v_pred, (N,) vec3
-        # (ti_kernels.garment_step.blocked_substeps); False: one particle at a time
-        self.blocked = True
         self.xs = ti.Vector.field(3, ti.f32, shape=self.model.capacity_particles,
                                   layout=ti.Layout.SOA)
         self.v_preds = ti.Vector.field(3, ti.f32, shape=self.model.capacity_particles,
@@ -587,11 +589,12 @@ class KnitSim:
             self._hybrid_substeps(decay)
             return t_contacts
         n = m.particle_count
-        if self.padded:
-            to_padded(m.x, n, self.x4)     # v_pred needs no copy: the first drift writes it
+        x, v_pred = self._working()
+        if x is not m.x:
+            copy_in(m.x, n, x)              # v_pred needs no copy: the first drift writes it
         self._run_substeps(self._full_launch(n, decay))
-        if self.padded:
-            from_padded(self.x4, self.v_pred4, n, m.x, m.v_pred)
+        if x is not m.x:
+            copy_out(x, v_pred, n, m.x, m.v_pred)
         return t_contacts
 
     def _hybrid_substeps(self, decay: float):
@@ -620,6 +623,14 @@ class KnitSim:
                         p.bound, p.n, sim.collision_margin, self.frame_dt,
                         self.plane0, self.plane1, self.plane_v)
 
+    def _working(self):
+        """(x, v_pred) the full-physics substeps run on: the SoA copies when
+        blocked, else the padded copies or the model's own fields."""
+        m = self.model
+        if self.blocked:
+            return self.xs, self.v_preds
+        return (self.x4, self.v_pred4) if self.padded else (m.x, m.v_pred)
+
     def _full_launch(self, n: int, decay: float):
         m, mat, sim = self.model, self.scene.material, self.scene.simulation
 
@@ -627,6 +638,7 @@ class KnitSim:
 
         x, v_pred = (self.x4, self.v_pred4) if self.padded else (m.x, m.v_pred)
         if self.blocked:
+            x, v_pred = self.x4, self.v_pred4
             b = m.blocks
             counts = (len(b.start), len(b.pair), len(b.single)) if n else (0, 0, 0)
 
@@ -637,8 +649,8 @@ class KnitSim:
                                  m.irr_kr, m.irr_k, n, pairs, *counts,
                                  self.gravity, mat.damping, self.dt, decay,
                                  self.plane0, self.plane1, self.plane_v, sim.collision_margin,
-                                 mat.friction, s0, 1.0 / self.substeps, steps,
-                                 x, m.v, m.a, v_pred, self.xs, self.v_preds)
+                                 mat.friction, s0, 1.0 / self.substeps, steps, m.halo,
+                                 self.xs, m.v, m.a, self.v_preds, x, v_pred)
             return launch
 
         def launch(s0, steps):
@@ -682,8 +694,9 @@ class KnitSim:
         cached kernel is still compiled by LLVM when a process first runs it)."""
         self._contacts(0)
         m = self.model
-        to_padded(m.x, 0, self.x4)
-        from_padded(self.x4, self.v_pred4, 0, m.x, m.v_pred)
+        for x, v_pred in ((self.x4, self.v_pred4), (self.xs, self.v_preds)):
+            copy_in(m.x, 0, x)
+            copy_out(x, v_pred, 0, m.x, m.v_pred)
         launch = self._full_launch(0, 1.0)
         for k in self._launch_steps():
             launch(0, k)

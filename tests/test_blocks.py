@@ -67,35 +67,79 @@ def test_blocks_partition_the_garment_and_match_its_rows(settled):
             row = slice(h.adj_offset[i], h.adj_offset[i + 1])
             np.testing.assert_array_equal(h.adj_other[row] - i, b.offset[t])
             np.testing.assert_array_equal(h.adj_k[row], b.k[t])
+    outside = np.concatenate([b.pair, b.pair + P, b.single])      # their neighbours' padded copies
+    need = np.zeros(n, bool)
+    need[outside] = True
+    for i in outside:
+        need[h.adj_other[h.adj_offset[i]:h.adj_offset[i + 1]]] = True
+    np.testing.assert_array_equal(m.halo.to_numpy()[:n].astype(bool), need)
     ell = m.ell_kr.to_numpy()[:len(b.start)]                # k x rest of each lane's entries
     i = b.start[0] + b.first[0]
     row = slice(h.adj_offset[i], h.adj_offset[i + 1])
     np.testing.assert_allclose(ell[0, :, b.first[0]], (h.adj_k * h.adj_rest)[row], rtol=1e-6)
 
 
-def _one_launch(sim, blocked):
-    """(x, v, a) after one launch of 4 substeps from the sim's state, blocked or not."""
+def _one_launch(sim, blocked, dt=None):
+    """(x, v, a, v_pred) after one launch of 4 substeps of dt (default the sim's)
+    from the sim's state, blocked or not."""
     m = sim.model
     saved = [f.to_numpy() for f in (m.x, m.v, m.a, m.v_pred)]
-    sim.blocked = blocked
+    sim.blocked, sim_dt = blocked, sim.dt
+    sim.dt = sim_dt if dt is None else dt
     n = m.particle_count
-    from ti_kernels.garment_step import to_padded
-    to_padded(m.x, n, sim.x4)
+    from ti_kernels.garment_step import copy_in
+    x, v_pred = sim._working()
+    copy_in(m.x, n, x)
     sim._full_launch(n, 1.0)(0, 4)
-    out = sim.x4.to_numpy()[:n, :3], m.velocities(), m.accelerations()
+    out = x.to_numpy()[:n, :3], m.velocities(), m.accelerations(), v_pred.to_numpy()[:n, :3]
     for f, value in zip((m.x, m.v, m.a, m.v_pred), saved):
         f.from_numpy(value)
-    sim.blocked = False
+    sim.blocked, sim.dt = False, sim_dt
     return out
 
 
-def test_blocked_substeps_equal_the_per_particle_gather_to_rounding(settled):
-    x, v, a = _one_launch(settled, True)
-    x0, v0, a0 = _one_launch(settled, False)
-    assert np.abs(a0).max() > 10.0                          # springs are working
-    np.testing.assert_allclose(a, a0, rtol=0, atol=2e-5 * np.abs(a0).max())
-    np.testing.assert_allclose(v, v0, rtol=0, atol=2e-5 * np.abs(v0).max() + 1e-6)
-    np.testing.assert_allclose(x, x0, rtol=0, atol=1e-6)
+def _reference(sim, x, v_pred):
+    """(a, scale) in float64 over the CSR: a = g + F(x, v_pred) / m as the spring
+    funcs define it, and scale = the sum over each particle's entries of the
+    terms that cancel in a spring's force (k l, k rest, damping |dv|, N) over m:
+    float32 rounds each spring's force by a few 1e-7 of its terms."""
+    h, damping = sim.model.host, sim.scene.material.damping
+    n = len(h.x)
+    owner = np.repeat(np.arange(n), np.diff(h.adj_offset))
+    d = x[h.adj_other].astype(np.float64) - x[owner]
+    dv = v_pred[h.adj_other].astype(np.float64) - v_pred[owner]
+    inv_l = 1.0 / np.sqrt(np.maximum(np.einsum("ij,ij->i", d, d), 1e-20))
+    s = h.adj_k + inv_l * (damping * np.einsum("ij,ij->i", dv, d) * inv_l
+                           - h.adj_k * h.adj_rest)
+    f = s[:, None] * d
+    w = h.inv_mass[:, None]
+    force = np.zeros((n, 3))
+    np.add.at(force, owner, f)
+    terms = h.adj_k / inv_l + h.adj_k * h.adj_rest + damping * np.linalg.norm(dv, axis=1)
+    scale = np.zeros(n)
+    np.add.at(scale, owner, terms)
+    free = h.inv_mass > 0
+    a = np.where(free[:, None], np.asarray(sim.gravity) + w * force, 0.0)
+    return a, scale * h.inv_mass
+
+
+def test_blocked_forces_equal_the_float64_ones_to_rounding(settled):
+    # dt = 0: the drift leaves x and v as they are (contacts aside): each gather's
+    # accelerations against float64 sums over its own x and v_pred
+    for blocked in (True, False):
+        x, _, a, v_pred = _one_launch(settled, blocked, dt=0.0)
+        ref, scale = _reference(settled, x, v_pred)
+        assert np.abs(ref).max() > 10.0                     # springs are working
+        err = np.abs(a - ref).max(axis=1)
+        assert np.all(err <= 1e-6 * scale), (blocked, (err / scale).max())    # 3e-8 seen
+
+
+def test_blocked_substeps_equal_the_per_particle_ones_to_rounding(settled):
+    x, v, a, _ = _one_launch(settled, True)
+    x0, v0, a0, _ = _one_launch(settled, False)
+    assert np.abs(x - x0).max() < 1e-6 and np.abs(x0 - settled.model.positions()).max() > 1e-5
+    # velocities as far apart as a position rounding of 1e-6 m makes over a substep
+    assert np.abs(v - v0).max() < 1e-6 / settled.dt
 
 
 def test_scaled_stiffness_reaches_the_blocks(ti_cpu, coarse_scene):
@@ -106,9 +150,10 @@ def test_scaled_stiffness_reaches_the_blocks(ti_cpu, coarse_scene):
     k_before = sim.model.blk_k.to_numpy()
     sim.model.scale_stiffness(3.0)
     np.testing.assert_allclose(sim.model.blk_k.to_numpy(), 3.0 * k_before, rtol=1e-6)
-    x, v, a = _one_launch(sim, True)
-    x0, v0, a0 = _one_launch(sim, False)
-    np.testing.assert_allclose(a, a0, rtol=0, atol=2e-5 * np.abs(a0).max())
+    x, _, a, v_pred = _one_launch(sim, True, dt=0.0)
+    sim.model.host.adj_k = sim.model.host.adj_k * 3.0     # the float64 reference's springs
+    ref, scale = _reference(sim, x, v_pred)
+    assert np.all(np.abs(a - ref).max(axis=1) <= 1e-6 * scale)
 
 
 def test_blocked_frames_follow_the_unblocked_ones(ti_cpu, coarse_scene):

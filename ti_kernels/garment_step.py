@@ -61,27 +61,33 @@ def blocked_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
                      plane0: ti.template(), plane1: ti.template(), plane_v: ti.template(),
                      margin: ti.f32, friction: ti.f32, s0: ti.i32, inv_total: ti.f32,
                      steps: ti.template(),
-                     # outputs: x, v, a, v_pred (in place); xs, v_preds: SoA copies of x, v_pred
-                     x: ti.template(), v: ti.template(), a: ti.template(), v_pred: ti.template(),
-                     xs: ti.template(), v_preds: ti.template()):
-    """`garment_substeps` with the particles of the blocks (knit.particles.Blocks)
-    visited a block at a time (ti_kernels.springs.block_forces, reading the SoA
-    copies xs and v_preds the drift loop writes); those outside the blocks as
-    there, by pair where both of a pair are outside (irr_pair), else one by one
-    (irr_single), their rows read from the copies in visit order (irr_offset,
-    irr_other, irr_kr, irr_k). Blocks and the rest are two loops: one loop
-    over both cost more (alternating rounds). The default sweater's substep:
-    0.82x garment_substeps (24 alternating rounds of 40 substeps from one
-    saved state, AMD EPYC, 2 cores), its blocks 83 % of the particles; the
-    same with the rest also on SoA fields 1.00x (their gathers touch three
-    cache lines a neighbour), with v_pred on SoA only 0.83x."""
+                     halo: ti.template(),
+                     # outputs: xs, v, a, v_preds (in place); x, v_pred where halo[i]
+                     xs: ti.template(), v: ti.template(), a: ti.template(),
+                     v_preds: ti.template(), x: ti.template(), v_pred: ti.template()):
+    """`garment_substeps` on SoA positions and predicted velocities (xs, v_preds,
+    ti.Layout.SOA), with the particles of the blocks (knit.particles.Blocks)
+    visited a block at a time (ti_kernels.springs.block_forces); those outside
+    the blocks as there, by pair where both of a pair are outside (irr_pair),
+    else one by one (irr_single), their rows read from the copies in visit
+    order (irr_offset, irr_other, irr_kr, irr_k), and their neighbours' x and
+    v_pred from padded vec4 copies (x, v_pred) that the drift loop writes for
+    those particles only (halo[i] = 1: 33 % of the default sweater's).
+
+    Measured on the default sweater's substep (alternating rounds of 40
+    substeps from one saved state, AMD EPYC, 2 cores), against
+    garment_substeps: 0.82x with the blocks reading SoA copies of the padded
+    fields (24 rounds); the same with the rest on SoA fields too 1.00x (a
+    neighbour's gather then touches three cache lines, not one). Blocks and
+    the rest are two loops: one loop over both cost more."""
     for u in ti.static(range(steps)):
         alpha = (s0 + u + 1) * inv_total
         for i in range(n):
-            drift_collide(i, alpha, x, v, a, inv_mass, dt, plane0, plane1, plane_v, margin,
-                          friction, v_pred)
-            xs[i] = load3(x, i)
-            v_preds[i] = load3(v_pred, i)
+            drift_collide(i, alpha, xs, v, a, inv_mass, dt, plane0, plane1, plane_v, margin,
+                          friction, v_preds)
+            if halo[i]:
+                store3(x, i, xs[i])
+                store3(v_pred, i, v_preds[i])
         for t in range(n_blocks):
             fx, fy, fz = block_forces(t, xs, v_preds, blk_start, blk_offset, ell_kr, blk_k,
                                       damping)
@@ -179,19 +185,20 @@ def hybrid_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
 
 
 @ti.kernel
-def to_padded(x: ti.template(), n: ti.i32,
-              # outputs
-              x4: ti.template()):
-    """x4[i] = (x[i], 0) for the first n particles (garment_substeps on padded fields)."""
+def copy_in(x: ti.template(), n: ti.i32,
+            # outputs
+            x_work: ti.template()):
+    """x_work[i] = x[i] for the first n particles: the model's positions into the
+    working copy the substeps run on (padded vec4, ti_kernels.springs.store3, or SoA)."""
     for i in range(n):
-        store3(x4, i, x[i])
+        store3(x_work, i, x[i])
 
 
 @ti.kernel
-def from_padded(x4: ti.template(), v_pred4: ti.template(), n: ti.i32,
-                # outputs
-                x: ti.template(), v_pred: ti.template()):
-    """x[i], v_pred[i] = the first three components of x4[i], v_pred4[i]."""
+def copy_out(x_work: ti.template(), v_pred_work: ti.template(), n: ti.i32,
+             # outputs
+             x: ti.template(), v_pred: ti.template()):
+    """x[i], v_pred[i] = the working copies' (their first three components)."""
     for i in range(n):
-        x[i] = load3(x4, i)
-        v_pred[i] = load3(v_pred4, i)
+        x[i] = load3(x_work, i)
+        v_pred[i] = load3(v_pred_work, i)
