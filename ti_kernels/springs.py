@@ -22,6 +22,11 @@ exactly 16 entries for almost every vertex, so they run in the fixed-length
 loop alone. The default sweater's full-physics substep (alternating rounds,
 a 2-core Xeon): 0.80-0.82x the plain variable-length gather with pairs,
 0.85-0.92x with the fixed-length rows alone.
+
+Full physics visits runs of particles with alike rows (same neighbour
+offsets and stiffness entry by entry, knit.particles.find_blocks) 16 at a
+time instead (`block_forces`): vectorised across the particles, with plain
+vector loads of SoA positions, not gathers; the rows above serve the rest.
 """
 import taichi as ti
 
