@@ -192,8 +192,10 @@ class KnitSim:
         # blocked_substeps), the rest one by one, their neighbours read from the
         # padded copies; not blocked, one by one on the padded copies, (N,) vec4
         # (4th component 0: 16-byte particles for the gathers, ti_kernels.springs.
-        # load3), or with padded False on the model's own vec3 fields
-        self.blocked = True
+        # load3), or with padded False on the model's own vec3 fields. Blocked on the
+        # CPU only: a block is one thread's serial loop of 16 particles, which
+        # vectorises on a CPU core but would take 16x the parallelism from a GPU
+        self.blocked = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self.padded = True
         self.x4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
         self.v_pred4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
