@@ -346,11 +346,11 @@ class ParticleModel:
         self.blk_last = ti.field(ti.i32, shape=cb)           # (R,) i32, past the last one
         self.blk_offset = ti.field(ti.i32, shape=(cb, SLOTS))  # (R, SLOTS) i32, neighbour - self
         blk = (cb, SLOTS, LANES)
-        self.ell_kr = ti.field(ti.f32, shape=blk)   # (R, SLOTS, LANES) f32, N: k x rest, entry s of lane l
-        self.blk_k = ti.field(ti.f32, shape=(cb, SLOTS))     # (R, SLOTS) f32, N/m: entry s's k
-        self.irr_pair = ti.field(ti.i32, shape=n)            # (Q,) i32, pairs outside the blocks
-        self.irr_single = ti.field(ti.i32, shape=n)          # (S,) i32, the other particles outside
-        self.halo = ti.field(ti.u8, shape=n)     # (N,) u8, 1: outside the blocks or a neighbour of one
+        self.ell_kr = ti.field(ti.f32, shape=blk)   # (R, SLOTS, LANES) f32, N: k x rest
+        self.blk_k = ti.field(ti.f32, shape=(cb, SLOTS))  # (R, SLOTS) f32, N/m: entry s's k
+        self.irr_pair = ti.field(ti.i32, shape=n)   # (Q,) i32, pairs outside the blocks
+        self.irr_single = ti.field(ti.i32, shape=n)  # (S,) i32, the other particles outside
+        self.halo = ti.field(ti.u8, shape=n)   # (N,) u8, 1: outside the blocks or beside one
         # the rows of the particles outside the blocks, copied in visit order (pair
         # g's rows, then g + pairs's, for each of irr_pair; then irr_single's), so
         # the visits read them as one stream: (2Q + S + 1,) i32 row starts, then

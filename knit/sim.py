@@ -31,8 +31,8 @@ from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
 from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, select_contacts
-from ti_kernels.garment_step import (blocked_substeps, copy_out, garment_substeps,
-                                    hybrid_substeps, copy_in)
+from ti_kernels.garment_step import (blocked_substeps, copy_in, copy_out, garment_substeps,
+                                    hybrid_substeps)
 from ti_kernels.self_collision import extra_stiffness
 
 UNROLL = 4   # substeps per kernel launch
@@ -638,22 +638,22 @@ class KnitSim:
 
         pairs = m.pairs if n == m.particle_count else 0     # warm_up launches with n = 0
 
-        x, v_pred = (self.x4, self.v_pred4) if self.padded else (m.x, m.v_pred)
-        if self.blocked:
-            x, v_pred = self.x4, self.v_pred4
+        if self.blocked:                 # the rest's neighbours are read from the padded copies
             b = m.blocks
             counts = (len(b.start), len(b.pair), len(b.single)) if n else (0, 0, 0)
 
             def launch(s0, steps):
                 blocked_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
-                                 m.blk_start, m.blk_first, m.blk_last, m.blk_offset, m.ell_kr, m.blk_k,
-                                 m.irr_pair, m.irr_single, m.irr_offset, m.irr_other,
-                                 m.irr_kr, m.irr_k, n, pairs, *counts,
+                                 m.blk_start, m.blk_first, m.blk_last, m.blk_offset,
+                                 m.ell_kr, m.blk_k, m.irr_pair, m.irr_single, m.irr_offset,
+                                 m.irr_other, m.irr_kr, m.irr_k, n, pairs, *counts,
                                  self.gravity, mat.damping, self.dt, decay,
                                  self.plane0, self.plane1, self.plane_v, sim.collision_margin,
                                  mat.friction, s0, 1.0 / self.substeps, steps, m.halo,
-                                 self.xs, m.v, m.a, self.v_preds, x, v_pred)
+                                 self.xs, m.v, m.a, self.v_preds, self.x4, self.v_pred4)
             return launch
+
+        x, v_pred = self._working()
 
         def launch(s0, steps):
             garment_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,

@@ -167,10 +167,11 @@ def block_forces(t, x, v, blk_start: ti.template(), blk_offset: ti.template(),
     as three local vectors of LANES (x, y and z components).
 
     The block's particles i = start + l have alike rows: entry s is a spring to
-    i + offset[s], with k x rest and k in block-major arrays (ell_kr[t, s, l],
-    blk_k[t, s]: a block's are one stretch of memory). So across the lane loop every load is at consecutive
-    addresses, and with x and v in SoA fields (ti.Layout.SOA) LLVM vectorises
-    that loop over the 16 lanes with plain vector loads, where the CSR row
+    i + offset[s], with k x rest per lane in a block-major array (ell_kr[t, s, l]:
+    a block's are one stretch of memory) and k per slot (blk_k[t, s]). So
+    across the lane loop every load is at consecutive addresses, and with x
+    and v in SoA fields (ti.Layout.SOA) LLVM vectorises that loop over the 16
+    lanes with plain vector loads, where the CSR row
     (row_force) gathers each neighbour's components one by one. Each lane
     sums its SLOTS springs in row order, its pair spring included (evaluated
     by both ends, as every other spring)."""
