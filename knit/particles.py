@@ -137,7 +137,7 @@ class Blocks:
     offset  (R, SLOTS) int32: entry s's neighbour is particle start + l + offset[s]
     k       (R, SLOTS) float64: entry s's stiffness (N/m), the same in every lane
     pair    (Q,) int32: particles g < pairs outside every block whose partner
-            g + pairs is outside too: visited as a pair (pair_accelerations)
+            g + pairs is outside too: visited as a pair (pair_row_accelerations)
     single  (S,) int32: every other particle outside the blocks
     """
     start: np.ndarray
@@ -392,7 +392,8 @@ class ParticleModel:
         self.a_source = None
 
     def _fill_blocks(self, h: ParticleArrays) -> None:
-        """The blocks of h's CSR (find_blocks) and their slot-major k x rest and k."""
+        """The blocks of h's CSR (find_blocks) with their lanes' k x rest and k, the
+        rest's rows copied in visit order, and the halo."""
         b = find_blocks(h.adj_offset, h.adj_other, h.adj_k, h.pairs)
         cn, cb = self.capacity_particles, self.blk_start.shape[0]
         self.blk_start.from_numpy(_padded(b.start, cb, np.int32))

@@ -643,8 +643,7 @@ class KnitSim:
             counts = (len(b.start), len(b.pair), len(b.single)) if n else (0, 0, 0)
 
             def launch(s0, steps):
-                blocked_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
-                                 m.blk_start, m.blk_first, m.blk_last, m.blk_offset,
+                blocked_substeps(m.inv_mass, m.blk_start, m.blk_first, m.blk_last, m.blk_offset,
                                  m.ell_kr, m.blk_k, m.irr_pair, m.irr_single, m.irr_offset,
                                  m.irr_other, m.irr_kr, m.irr_k, n, pairs, *counts,
                                  self.gravity, mat.damping, self.dt, decay,

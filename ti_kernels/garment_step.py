@@ -48,8 +48,7 @@ def drift_collide(i, alpha, x, v, a, inv_mass, dt, plane0: ti.template(),
 
 
 @ti.kernel
-def blocked_substeps(inv_mass: ti.template(), adj_offset: ti.template(),
-                     adj_other: ti.template(), adj_kr: ti.template(), adj_k: ti.template(),
+def blocked_substeps(inv_mass: ti.template(),
                      blk_start: ti.template(), blk_first: ti.template(), blk_last: ti.template(),
                      blk_offset: ti.template(), ell_kr: ti.template(), blk_k: ti.template(),
                      irr_pair: ti.template(), irr_single: ti.template(),
