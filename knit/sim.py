@@ -35,7 +35,12 @@ from ti_kernels.garment_step import (blocked_substeps, copy_in, copy_out, garmen
                                     hybrid_substeps)
 from ti_kernels.self_collision import extra_stiffness
 
-UNROLL = 4   # substeps per kernel launch
+# Substeps per kernel launch. 2, not 4: a new simulation's first frame compiles
+# its substep kernel for its own fields (Taichi instantiates a template kernel
+# per field), 7 s at 2 against 18 s at 4 for the blocked kernel (preview
+# sweater, cold cache, AMD EPYC 2 cores), while a frame of the default sweater
+# runs 1.05x and 0.90x the time of 4 in two runs of alternating rounds (1: 1.23x).
+UNROLL = 2
 # With remeshing, every field is allocated for this many times the loop
 # lattice's particles, springs and faces: the finest edge is one loop, but a
 # refined fold or a split seam can ask for a little more than the lattice.
