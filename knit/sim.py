@@ -21,10 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from knit.avatar import Avatar, clamp_pose
+from knit import build_cache
+from knit.avatar import clamp_pose
 from knit.config import Scene
 from knit.cuboid import build_cuboid
-from knit.garment import Garment, build_garment
+from knit.garment import Garment
 from knit.guard import MAX_HALVINGS, COOLDOWN_FRAMES, Guard, SimulationError
 from knit.hybrid import SC_MAX_PAIRS, HybridLayers, single_layer, splits
 from knit.integrator import Integrator
@@ -159,9 +160,9 @@ class KnitSim:
         self._worker_snapshot = None  # (V,3) the inner layer its job in flight was made from
         self.next_remesh = None   # frame of the next scheduled remesh; None: no schedule
         self._recent_ms = []      # ms of the last RECENT_FRAMES frames, remeshes left out
-        self.avatar = Avatar(scene.mannequin)
+        self.avatar = build_cache.avatar(scene.mannequin)      # once per process (shared)
         self.clip = clip if isinstance(clip, Clip) else load_clip(clip or scene.motion)
-        self.garment: Garment = build_garment(scene, self.avatar)
+        self.garment: Garment = build_cache.garment(scene, self.avatar)   # a copy
         self.builder = build_cuboid(self.garment, scene)
         arrays = self.builder.arrays()
         head = REMESH_HEADROOM if remesh else 1.0
