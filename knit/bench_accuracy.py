@@ -37,7 +37,6 @@ only, and the log-log slope of ms per frame against loops.
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -58,6 +57,7 @@ VARIANTS = (                    # (name, ratios tight/floating/loose)
     ("floating only 0/1/0", (0.0, 1.0, 0.0)),
     ("full, automatic step", (1.0, 0.0, 0.0)),
 )
+FULL_AUTO = VARIANTS[-1][0]      # full physics at the automatic step (the reference's half)
 REFERENCE = "reference"
 REMESHED = ", remeshed"          # the name suffix of a variant's run on the adaptive mesh
 COARSE = 2.0                     # the coarser remeshing level also measured (RemeshParams.coarseness)
@@ -75,16 +75,21 @@ class Plan:
     yarn_repeats: int             # yarn-geometry updates per timed batch
     peer_rounds: int              # core/peer rounds (light run_core)
     quick: bool
+    variants: tuple = tuple(name for name, _ in VARIANTS)   # run on the lattice and remeshed
     coarse_variants: tuple = COARSE_VARIANTS   # the variants also remeshed at COARSE
     render_frames: int = 10       # pictures timed by time_render
 
 
 def make_plan(scene, clip, quick: bool) -> Plan:
     if quick:
+        # every simulation compiles its own kernels (Taichi instantiates them per
+        # field): on a cold cache a simulation's build and first frame are ~15 s
+        # on 2 cores, so --quick runs the three the budget picks among most
+        # (the default hybrid, the cheapest 0/1/0, full physics): 9 simulations, not 15
         return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
                     scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True,
-                    coarse_variants=("floating only 0/1/0", "full, automatic step"),
-                    render_frames=3)                                  # within 90 s
+                    variants=(VARIANTS[0][0], "floating only 0/1/0", FULL_AUTO),
+                    coarse_variants=("floating only 0/1/0", FULL_AUTO), render_frames=3)
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
                 scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
@@ -209,37 +214,6 @@ def frame_state(sim, offset, nbr) -> dict:
 
 # ---------------------------------------------------------------- the lockstep run
 
-@contextlib.contextmanager
-def shared_build():
-    """Within: KnitSim builds the avatar once per mannequin and the garment
-    once per lattice (a copy each), instead of once per simulation. Both are
-    pure functions of the scene (numpy only) and take most of a build (ray
-    casting); every variant here shares them, so this only saves time."""
-    import copy
-    from knit import sim as sim_module
-    from knit.config import Layers
-    avatar0, garment0 = sim_module.Avatar, sim_module.build_garment
-    avatars, garments = {}, {}
-
-    def avatar(mannequin):
-        key = repr(mannequin)
-        if key not in avatars:
-            avatars[key] = avatar0(mannequin)
-        return avatars[key]
-
-    def garment(scene, av):
-        key = (repr(dataclasses.replace(scene, layers=Layers())), id(av))
-        if key not in garments:
-            garments[key] = garment0(scene, av)
-        return copy.deepcopy(garments[key])
-
-    sim_module.Avatar, sim_module.build_garment = avatar, garment
-    try:
-        yield
-    finally:
-        sim_module.Avatar, sim_module.build_garment = avatar0, garment0
-
-
 def _quiet() -> bool:
     return os.environ.get("KNITSIM_PROGRESS") == "0"
 
@@ -277,29 +251,28 @@ def run_variants(scene, clip, plan: Plan) -> tuple[dict, list, dict]:
     from knit.render import focal_px
     from knit.yarn import time_update
     STAGES = StageTimes.STAGES                     # the columns of _stage_totals
-    builds = tqdm(total=len(VARIANTS) + 1, desc="bench accuracy (build + calibrate)",
-                  unit="sim", disable=_quiet())
-    builds.total += len(VARIANTS) + len(plan.coarse_variants)
+    variants = [(name, ratios) for name, ratios in VARIANTS if name in plan.variants]
+    builds = tqdm(total=2 * len(variants) + len(plan.coarse_variants) + 1, unit="sim",
+                  desc="bench accuracy (build + calibrate)", disable=_quiet())
     sims = []
-    with shared_build():
-        for name, ratios in VARIANTS:
-            sims.append((name, ratios, KnitSim(scene, clip, ratios=ratios)))
-            builds.update()
-        full_auto = sims[-1][2]
-        for name, ratios in VARIANTS:                     # the same on the adaptive mesh
-            sims.append((name + REMESHED, ratios,
-                         KnitSim(scene, clip, ratios=ratios, remesh=True)))
-            builds.update()
-        coarse = dataclasses.replace(scene, remesh=dataclasses.replace(
-            scene.remesh, coarseness=COARSE * scene.remesh.coarseness))
-        for name, ratios in VARIANTS:                     # ... and remeshed coarser
-            if name in plan.coarse_variants:
-                sims.append((f"{name}{REMESHED} x{COARSE:g}", ratios,
-                             KnitSim(coarse, clip, ratios=ratios, remesh=True)))
-                builds.update()
-        ref = KnitSim(scene, clip, substeps=REF_STEP_FACTOR * full_auto.substeps,
-                      ratios=(1.0, 0.0, 0.0))
+    for name, ratios in variants:
+        sims.append((name, ratios, KnitSim(scene, clip, ratios=ratios)))
         builds.update()
+    full_auto = next(sim for name, _, sim in sims if name == FULL_AUTO)
+    for name, ratios in variants:                     # the same on the adaptive mesh
+        sims.append((name + REMESHED, ratios,
+                     KnitSim(scene, clip, ratios=ratios, remesh=True)))
+        builds.update()
+    coarse = dataclasses.replace(scene, remesh=dataclasses.replace(
+        scene.remesh, coarseness=COARSE * scene.remesh.coarseness))
+    for name, ratios in variants:                     # ... and remeshed coarser
+        if name in plan.coarse_variants:
+            sims.append((f"{name}{REMESHED} x{COARSE:g}", ratios,
+                         KnitSim(coarse, clip, ratios=ratios, remesh=True)))
+            builds.update()
+    ref = KnitSim(scene, clip, substeps=REF_STEP_FACTOR * full_auto.substeps,
+                  ratios=(1.0, 0.0, 0.0))
+    builds.update()
     builds.close()
     sims.insert(0, (REFERENCE, (1.0, 0.0, 0.0), ref))
     offset, nbr = vertex_adjacency(ref.garment.faces, ref.vertex_count)
@@ -415,8 +388,7 @@ def run_scaling(scene, clip, plan: Plan, base: list) -> list:
         s = dataclasses.replace(s, layers=dataclasses.replace(
             s.layers, calibration_frames=plan.scaling_calibration))
         pair = [("full", (1.0, 0.0, 0.0)), ("hybrid", hybrid_ratios)]
-        with shared_build():
-            sims = [(kind, KnitSim(s, clip, ratios=r)) for kind, r in pair]
+        sims = [(kind, KnitSim(s, clip, ratios=r)) for kind, r in pair]
         for _ in range(2):                             # warm-up (and the first JIT)
             for _, sim in sims:
                 sim.step()

@@ -49,9 +49,9 @@ def test_schema(quick):
         assert {"physics", "collision", "near_rigid", "layers", "guard", "pose", "yarn"} <= set(r["stage_ms"])
         assert "ms_per_frame" not in r or r["stage_ms"]["collision"] > 0    # contacts every frame
     ratios = {(tuple(r["ratios"]), r["remesh"]) for r in d["runs"]}
-    for want in ((0.35, 0.30, 0.35), (0.2, 0.6, 0.2), (0.1, 0.8, 0.1), (0.5, 0.0, 0.5),
-                 (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):
+    for want in ((0.35, 0.30, 0.35), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):   # --quick's three
         assert (want, False) in ratios and (want, True) in ratios     # lattice and remeshed
+    assert len(d["runs"]) == 1 + 3 * 2 + 2          # the reference, x2: 0/1/0 and full only
     lattice = d["reference"]["vertices"]
     for r in d["runs"]:
         if r["remesh"] and "ms_per_frame" in r:     # on the adaptive mesh, remeshed in the window
@@ -149,6 +149,23 @@ def test_budget_picks_and_the_saved_front(quick):
     for c in front.candidates:
         r = next(r for r in runs if r["name"] == c.name)
         assert c.cost == pytest.approx(r["ms_per_frame"] / d["reference"]["ms_per_frame"])
+
+
+def test_the_full_plan_runs_every_ratio_on_both_meshes_and_quick_a_subset():
+    """The paper's ratios (0.35/0.30/0.35, 0.2/0.6/0.2, 0.1/0.8/0.1), 0.5/0/0.5,
+    floating only and full physics: all in the full run; --quick's are among them."""
+    from types import SimpleNamespace
+    from knit.bench_accuracy import COARSE_VARIANTS, VARIANTS, make_plan
+    ratios = dict(VARIANTS)
+    assert set(ratios.values()) == {(0.35, 0.30, 0.35), (0.2, 0.6, 0.2), (0.1, 0.8, 0.1),
+                                    (0.5, 0.0, 0.5), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)}
+    full = make_plan(SimpleNamespace(simulation=SimpleNamespace(fps=30)),
+                     SimpleNamespace(duration=1.0), quick=False)
+    quick = make_plan(None, None, quick=True)
+    assert set(full.variants) == set(ratios) and set(full.coarse_variants) == set(COARSE_VARIANTS)
+    assert set(quick.variants) < set(full.variants)
+    assert set(quick.coarse_variants) <= set(quick.variants)
+    assert all(sum(ratios[v]) == pytest.approx(1) for v in ratios)
 
 
 def test_measures_by_closed_form():
