@@ -1,6 +1,6 @@
 """`bench --suite accuracy --quick`: the files, the bench.json schema of issue 7
 part 8, and relations that must hold whatever the machine's speed (never a
-timing against a threshold). One quick run per module (under 90 s)."""
+timing against a threshold). One quick run per module (95 s, about 4 minutes on a cold Taichi cache)."""
 import json
 import math
 import os
@@ -24,7 +24,8 @@ def quick(tmp_path_factory):
     env = dict(os.environ, KNITSIM_PROGRESS="0", KNITSIM_CACHE=str(out / "cache"))
     r = subprocess.run([sys.executable, str(ROOT / "main.py"), "bench", "--suite", "accuracy",
                         "--quick", "--arch", "cpu", "--out", str(out / "bench")],
-                       capture_output=True, text=True, env=env, timeout=600)
+                       capture_output=True, text=True, env=env,
+                       timeout=1500)     # a hang guard: 190-230 s here on a cold cache
     assert r.returncode == 0, r.stderr[-2000:]
     return out / "bench", json.loads((out / "bench" / "bench.json").read_text()), r.stdout
 
