@@ -57,12 +57,12 @@ VARIANTS = (                    # (name, ratios tight/floating/loose)
     ("floating only 0/1/0", (0.0, 1.0, 0.0)),
     ("full, automatic step", (1.0, 0.0, 0.0)),
 )
-FULL_AUTO = VARIANTS[-1][0]      # full physics at the automatic step (the reference's half)
+DEFAULT_HYBRID, FLOATING_ONLY, FULL_AUTO = VARIANTS[0][0], VARIANTS[4][0], VARIANTS[5][0]
 REFERENCE = "reference"
 REMESHED = ", remeshed"          # the name suffix of a variant's run on the adaptive mesh
 COARSE = 2.0                     # the coarser remeshing level also measured (RemeshParams.coarseness)
-COARSE_VARIANTS = ("hybrid 0.35/0.30/0.35", "floating only 0/1/0",   # ... for these variants
-                   "full, automatic step")            # (0/1/0: the budget's cheapest pick)
+COARSE_VARIANTS = (DEFAULT_HYBRID, FLOATING_ONLY, FULL_AUTO)   # ... for these variants
+                                                      # (0/1/0: the budget's cheapest pick)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -88,8 +88,9 @@ def make_plan(scene, clip, quick: bool) -> Plan:
         # (the default hybrid, the cheapest 0/1/0, full physics): 9 simulations, not 15
         return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
                     scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True,
-                    variants=(VARIANTS[0][0], "floating only 0/1/0", FULL_AUTO),
-                    coarse_variants=("floating only 0/1/0", FULL_AUTO), render_frames=3)
+                    variants=(DEFAULT_HYBRID, FLOATING_ONLY, FULL_AUTO),
+                    coarse_variants=(FLOATING_ONLY, FULL_AUTO),
+                    render_frames=3)
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
                 scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
@@ -491,7 +492,7 @@ def run(scene, clip, *, quick: bool, arch: str) -> dict:
     for r in ok:
         if r["remesh"]:
             continue                               # scaling: on the loop lattice
-        if r["name"] == "full, automatic step":
+        if r["name"] == FULL_AUTO:
             base.append({"model": "full", "ratios": r["ratios"], "loops": r["loops"],
                          "particles": r["particles"], "substeps": r["substeps"],
                          "wale_spacing": scene.gauge.wale_spacing,
@@ -574,7 +575,7 @@ def write_outputs(result: dict, out: Path) -> list:
 def table1(result: dict) -> str:
     """The paper's Table 1 redone: time per frame and speedup per stratification ratio."""
     ref = result["reference"]
-    full = next((r for r in result["runs"] if r["name"] == "full, automatic step"), None)
+    full = next((r for r in result["runs"] if r["name"] == FULL_AUTO), None)
     lines = [f"# Table 1, redone ({result['scene']}, clip {result['clip']}, "
              f"{ref['loops']} loops, {ref['timed_frames']} timed frames)", "",
              f"Reference: full physics at {ref['substeps']} substeps ({ref['step_factor']}x the "

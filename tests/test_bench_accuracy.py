@@ -73,7 +73,7 @@ def test_schema(quick):
             assert r["stage_ms"]["render"] == rd["ms_per_frame"]
     # the coarser remeshing level (the controller's other level): fewer vertices
     by = {(tuple(r["ratios"]), r.get("remesh_coarseness")): r for r in d["runs"] if r["remesh"]}
-    assert ((1.0, 0.0, 0.0), 2.0) in by                   # --quick: full physics only
+    assert ((1.0, 0.0, 0.0), 2.0) in by                   # --quick: 0/1/0 and full physics
     for (want, level), coarse in by.items():
         fine = by[(want, 1.0)]
         if level == 2.0 and "ms_per_frame" in fine and "ms_per_frame" in coarse:

@@ -1,7 +1,5 @@
 """knit.build_cache: the memo is the function (the same arrays as a fresh
 build), shared where it says and copied where it says."""
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -9,8 +7,6 @@ from knit import build_cache
 from knit.avatar import Avatar
 from knit.config import load_scene
 from knit.garment import build_garment
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture
