@@ -17,9 +17,9 @@ def ti_cpu():
     import taichi as ti
     from knit.taichi_setup import short_debug_info
     short_debug_info()                      # as the command line does (knit.cli.init_taichi)
-    from knit.cli import OFFLINE_CACHE_BYTES
+    from knit.cli import OFFLINE_CACHE_BYTES, OPT_LEVEL
     ti.init(arch=ti.cpu, default_fp=ti.f32, offline_cache=True,    # the cache as the command line's
-            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
+            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES, opt_level=OPT_LEVEL)
     return ti
 
 try:    # property tests draw the same examples on every run: CI is deterministic
