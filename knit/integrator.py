@@ -12,9 +12,9 @@ import math
 from typing import Callable
 
 from knit.particles import ParticleModel
-from ti_kernels.integrate import (advance_positions, air_damping, explicit_euler_step,
-                                  gather_forces_update_velocities, make_verlet_substeps,
-                                  symplectic_euler_step)
+from ti_kernels.integrate import (advance_positions, air_damping, euler_substeps,
+                                  explicit_euler_step, gather_forces_update_velocities,
+                                  make_verlet_substeps, symplectic_euler_step)
 from ti_kernels.springs import gather_forces
 
 
@@ -64,10 +64,16 @@ class Integrator:
 
     def run(self, model: ParticleModel, dt: float, substeps: int, gravity=(0.0, -9.81, 0.0),
             damping: float = 0.0, air_damping: float = 0.0) -> None:
-        """`substeps` steps of dt with no hook; Verlet runs UNROLL substeps per launch."""
+        """`substeps` steps of dt with no hook: Verlet UNROLL substeps per launch;
+        Euler all in one serial launch (`_euler_fused`), or with air damping one
+        step at a time."""
         if self.method is not Method.VELOCITY_VERLET:
-            for _ in range(substeps):
-                self.step(model, dt, gravity, damping, air_damping)
+            if air_damping > 0.0:
+                for _ in range(substeps):
+                    self.step(model, dt, gravity, damping, air_damping)
+            else:
+                self._euler_fused(model, dt, tuple(float(c) for c in gravity), float(damping),
+                                  substeps)
             return
         g, damping = tuple(float(c) for c in gravity), float(damping)
         left = substeps
@@ -101,6 +107,14 @@ class Integrator:
         self._substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
                        m.particle_count, m.pairs, g, damping, dt, math.exp(-air * dt), steps,
                        m.x, m.v, m.a, m.v_pred)
+
+    def _euler_fused(self, m, dt, g, damping, steps):
+        """`steps` Euler steps in one launch on one thread: `_euler`'s kernels,
+        fused (the stability study's small systems; ti_kernels.integrate.euler_substeps)."""
+        euler_substeps(m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,
+                       m.particle_count, g, damping, dt, steps,
+                       self.method is Method.SYMPLECTIC_EULER, m.x, m.v, m.a)
+        m.a_source = None  # a belongs to the old state
 
     def _euler(self, m, dt, g, damping, air, after_positions):
         gather_forces(m.x, m.v, m.inv_mass, m.adj_offset, m.adj_other, m.adj_kr, m.adj_k,

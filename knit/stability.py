@@ -180,9 +180,10 @@ class Bench:
             chunk = min(every, steps - done)
             integ.run(m, dt, chunk, gravity=NO_GRAVITY)
             done += chunk
-            e = total_energy(m)
+            v = m.velocities()
+            e = total_energy(m, v=v)
             times.append(done * dt), energies.append(e)
-            if not math.isfinite(e) or not np.all(np.isfinite(m.velocities())):
+            if not math.isfinite(e) or not np.all(np.isfinite(v)):
                 return False, times, energies
             if done <= warm:
                 e_ref = max(e_ref, e)

@@ -55,6 +55,28 @@ def test_chain_matches_eigenvalues_and_exceeds_gershgorin(bench):
         assert measured == pytest.approx(exact, rel=0.10)
 
 
+@pytest.mark.parametrize("method", ["explicit_euler", "symplectic_euler"])
+def test_fused_euler_run_equals_step_by_step_bit_for_bit(bench, method):
+    """Integrator.run's Euler (all 11 steps in one serial launch, ti_kernels.
+    integrate.euler_substeps) against Integrator.step called 11 times (two
+    launches a step): the same arithmetic, so the same state to the last bit."""
+    bench.load(st.chain(np.array([2e-3, 1e-3, 5e-4, 2e-3]), np.array([40.0, 60.0, 30.0])))
+    m, integ = bench.model, bench.integrators[method]
+    dt = 0.5 * st.theory_dt(m.host)
+    states = []
+    for stepwise in (True, False):
+        m.set_state(bench.x0, bench.v0 + 0.1)
+        if stepwise:
+            for _ in range(11):
+                integ.step(m, dt, gravity=st.NO_GRAVITY)
+        else:
+            integ.run(m, dt, 11, gravity=st.NO_GRAVITY)          # one launch
+        states.append((m.positions().copy(), m.velocities().copy()))
+    assert not np.array_equal(states[0][0], bench.x0)            # it moved
+    np.testing.assert_array_equal(states[0][0], states[1][0])
+    np.testing.assert_array_equal(states[0][1], states[1][1])
+
+
 def test_explicit_euler_fails_for_any_step(bench):
     m, k = 0.01, 200.0
     omega = math.sqrt(k / (m / 2))

@@ -131,6 +131,20 @@ def air_damping(n: ti.i32, rate: ti.f32, dt: ti.f32,
         v[i] *= decay
 
 
+@ti.func
+def explicit_euler_update(i, a, dt, x, v):
+    """x += v dt, v += a dt, both from the old state (a from the forces at x, v)."""
+    x[i] += v[i] * dt
+    v[i] += a[i] * dt
+
+
+@ti.func
+def symplectic_euler_update(i, a, dt, x, v):
+    """v += a dt, then x += v_new dt (semi-implicit Euler)."""
+    v[i] += a[i] * dt
+    x[i] += v[i] * dt
+
+
 @ti.kernel
 def explicit_euler_step(a: ti.template(), inv_mass: ti.template(), n: ti.i32, dt: ti.f32,
                         # outputs: x, v (in place)
@@ -138,8 +152,7 @@ def explicit_euler_step(a: ti.template(), inv_mass: ti.template(), n: ti.i32, dt
     """x += v dt, v += a dt, both from the old state (a from gather_forces at x, v)."""
     for i in range(n):
         if inv_mass[i] > 0.0:
-            x[i] += v[i] * dt
-            v[i] += a[i] * dt
+            explicit_euler_update(i, a, dt, x, v)
 
 
 @ti.kernel
@@ -149,5 +162,28 @@ def symplectic_euler_step(a: ti.template(), inv_mass: ti.template(), n: ti.i32, 
     """v += a dt, then x += v_new dt (semi-implicit Euler)."""
     for i in range(n):
         if inv_mass[i] > 0.0:
-            v[i] += a[i] * dt
-            x[i] += v[i] * dt
+            symplectic_euler_update(i, a, dt, x, v)
+
+
+@ti.kernel
+def euler_substeps(inv_mass: ti.template(), adj_offset: ti.template(), adj_other: ti.template(),
+                   adj_kr: ti.template(), adj_k: ti.template(), n: ti.i32, gravity: vec3,
+                   damping: ti.f32, dt: ti.f32, steps: ti.i32, symplectic: ti.template(),
+                   # outputs: x, v, a (in place)
+                   x: ti.template(), v: ti.template(), a: ti.template()):
+    """`steps` explicit (or symplectic) Euler steps in one launch, each
+    gather_forces then explicit_euler_step (symplectic_euler_step): the same
+    arithmetic as those two kernels called in turn, on one thread. For the
+    stability study, whose dt bisections step systems of a few hundred
+    particles thousands of times: there a launch costs more than the step."""
+    ti.loop_config(serialize=True)
+    for _ in range(steps):
+        for i in range(n):
+            a[i] = particle_acceleration(i, x, v, inv_mass, adj_offset, adj_other, adj_kr,
+                                         adj_k, gravity, damping)
+        for i in range(n):
+            if inv_mass[i] > 0.0:
+                if ti.static(symplectic):
+                    symplectic_euler_update(i, a, dt, x, v)
+                else:
+                    explicit_euler_update(i, a, dt, x, v)
