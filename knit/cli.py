@@ -219,13 +219,22 @@ def make_parser() -> argparse.ArgumentParser:
 # again mid-run, a 2-6 s stall at the layers' takeover and at the first loose
 # vertex, against about 1 s when they load from the cache.
 OFFLINE_CACHE_BYTES = 1 << 30
-# Taichi's opt_level (its default is 1). 0 compiles a new simulation's kernels in
-# about half the time, and the kernels run as fast: preview sweater at full
-# physics, cold cache, first frame 4.2-5.1 s against 9.1-9.3 s; default sweater,
-# 6 alternating rounds in one process, frame time at 0 / at 1: median 0.91
-# (AMD EPYC, 2 cores). Every simulation compiles its kernels for its own fields
-# (ti_kernels.fields), so this is most of a new simulation's start-up.
-OPT_LEVEL = 0
+
+
+def opt_level() -> int:
+    """Taichi's opt_level: $KNITSIM_OPT_LEVEL, else Taichi's default, 1.
+
+    The tests run at 0 (tests/conftest.py sets it, for their subprocesses too):
+    a new simulation compiles its kernels for its own fields (ti_kernels.fields),
+    and at 0 in about half the time (preview sweater at full physics, cold
+    cache: first frame 4.2-5.1 s against 9.1-9.3 s). The command line keeps 1:
+    `bench --suite core` measured ours at 101.5 ns per particle-substep at 0
+    against 66.4 ns at 1, one run each on a loaded machine (AMD EPYC, 2 cores),
+    where 6 alternating frame-time rounds in one process had given 0.91x."""
+    value = os.environ.get("KNITSIM_OPT_LEVEL", "1")
+    if value not in ("0", "1", "2", "3"):
+        raise UsageError(f"KNITSIM_OPT_LEVEL: {value!r} is not 0, 1, 2 or 3")
+    return int(value)
 
 
 def init_taichi(arch: str):
@@ -244,7 +253,7 @@ def init_taichi(arch: str):
             chosen = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[arch]
         ti.init(arch=chosen, default_fp=ti.f32, offline_cache=True, log_level=ti.WARN,
                 random_seed=0, offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES,
-                opt_level=OPT_LEVEL)
+                opt_level=opt_level())
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan") and actual != chosen:
         raise UsageError(f"--arch: {arch} is not available on this machine")

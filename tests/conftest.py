@@ -8,6 +8,9 @@ import pytest
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):   # as knit/__init__.py: before numpy
     os.environ.setdefault(_var, "1")
+# Taichi's opt_level 0 here and in the tests' subprocesses: kernels compile in
+# half the time (knit.cli.opt_level; the command line keeps Taichi's 1)
+os.environ.setdefault("KNITSIM_OPT_LEVEL", "0")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
@@ -17,9 +20,9 @@ def ti_cpu():
     import taichi as ti
     from knit.taichi_setup import short_debug_info
     short_debug_info()                      # as the command line does (knit.cli.init_taichi)
-    from knit.cli import OFFLINE_CACHE_BYTES, OPT_LEVEL
+    from knit.cli import OFFLINE_CACHE_BYTES, opt_level
     ti.init(arch=ti.cpu, default_fp=ti.f32, offline_cache=True,    # the cache as the command line's
-            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES, opt_level=OPT_LEVEL)
+            offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES, opt_level=opt_level())
     return ti
 
 try:    # property tests draw the same examples on every run: CI is deterministic

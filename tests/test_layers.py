@@ -133,8 +133,8 @@ EXACT_SCRIPT = """
 import os, sys
 from dataclasses import replace
 import numpy as np, taichi as ti
-from knit.cli import OPT_LEVEL
-ti.init(arch=ti.cpu, fast_math=False, offline_cache=True, opt_level=OPT_LEVEL)
+from knit.cli import opt_level
+ti.init(arch=ti.cpu, fast_math=False, offline_cache=True, opt_level=opt_level())
 from knit.config import load_scene
 from knit.sim import KnitSim
 scene = load_scene(sys.argv[1])
@@ -172,8 +172,8 @@ def test_hybrid_without_floating_layer_equals_full_physics_exactly(tmp_path, coa
 LIST_SCRIPT = """
 import sys
 import numpy as np, taichi as ti
-from knit.cli import OPT_LEVEL
-ti.init(arch=ti.cpu, fast_math=False, offline_cache=True, opt_level=OPT_LEVEL)
+from knit.cli import opt_level
+ti.init(arch=ti.cpu, fast_math=False, offline_cache=True, opt_level=opt_level())
 from dataclasses import replace
 import knit.sim as ks
 from knit.config import load_scene
