@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ti_kernels import fields
 from ti_kernels.guard import copy_state, frame_health
 
 MAX_HALVINGS = 4
@@ -65,9 +64,9 @@ class Guard:
 
     def __init__(self, model, total_mass: float):
         n = model.capacity_particles
-        self.x = fields.vector(3, ti.f32, shape=n)
-        self.v = fields.vector(3, ti.f32, shape=n)
-        self.a = fields.vector(3, ti.f32, shape=n)
+        self.x = ti.Vector.field(3, ti.f32, shape=n)
+        self.v = ti.Vector.field(3, ti.f32, shape=n)
+        self.a = ti.Vector.field(3, ti.f32, shape=n)
         self.model = model
         self.floor_energy = 0.5 * total_mass * ENERGY_FLOOR_SPEED ** 2
         self.last_energy = 0.0

@@ -33,7 +33,6 @@ import numpy as np
 import taichi as ti
 
 from knit import layers as L
-from ti_kernels import fields
 from ti_kernels.layers import sample_dynamic_data
 from ti_kernels.self_collision import SelfCollision, extra_stiffness
 from ti_kernels.near_rigid import (capture_reference_lengths, edge_residual,
@@ -83,36 +82,36 @@ class HybridLayers:
         self.V = g.vertex_count
         V = max(self.V, 1)
         n, e = m.capacity_particles, m.capacity_entries
-        self.order = fields.field(ti.i32, shape=n)
-        self.floating = fields.field(ti.i32, shape=n)
-        self.active_ids = fields.field(ti.i32, shape=n)     # (N,) i32, see _set_order
+        self.order = ti.field(ti.i32, shape=n)
+        self.floating = ti.field(ti.i32, shape=n)
+        self.active_ids = ti.field(ti.i32, shape=n)     # (N,) i32, see _set_order
         self.n_active = 0
-        self.x_start = fields.vector(3, ti.f32, shape=n)
-        self.x_goal = fields.vector(3, ti.f32, shape=n)
-        self.x_tmp = fields.vector(3, ti.f32, shape=n)
-        self.x_drift = fields.vector(3, ti.f32, shape=n)
-        self.ref_len = fields.field(ti.f32, shape=e)
+        self.x_start = ti.Vector.field(3, ti.f32, shape=n)
+        self.x_goal = ti.Vector.field(3, ti.f32, shape=n)
+        self.x_tmp = ti.Vector.field(3, ti.f32, shape=n)
+        self.x_drift = ti.Vector.field(3, ti.f32, shape=n)
+        self.ref_len = ti.field(ti.f32, shape=e)
         V = max(n // 2, 1)              # vertices the model can hold (an adaptive mesh's capacity)
-        self.dyn_G = fields.field(ti.f32, shape=V)
-        self.dyn_D = fields.field(ti.f32, shape=V)
-        self.dyn_D2 = fields.field(ti.f32, shape=V)
+        self.dyn_G = ti.field(ti.f32, shape=V)
+        self.dyn_D = ti.field(ti.f32, shape=V)
+        self.dyn_D2 = ti.field(ti.f32, shape=V)
         self.offset, self.nbr = L.vertex_adjacency(g.faces, self.V)
-        self.vadj_offset = fields.field(ti.i32, shape=V + 1)
-        self.vadj_nbr = fields.field(ti.i32, shape=max(len(self.nbr) * V // max(self.V, 1), 1))
+        self.vadj_offset = ti.field(ti.i32, shape=V + 1)
+        self.vadj_nbr = ti.field(ti.i32, shape=max(len(self.nbr) * V // max(self.V, 1), 1))
         self.vadj_offset.from_numpy(np.pad(self.offset, (0, V + 1 - len(self.offset)), mode="edge"))
         self.vadj_nbr.from_numpy(np.pad(self.nbr, (0, self.vadj_nbr.shape[0] - len(self.nbr))))
         self.version = 0
         self.promote = True                              # issue 8 part 2 (tests turn it off)
         self.promoted_until = np.zeros(self.V, np.int64)  # frame a promotion ends; 0: none
         self.promotions = 0                              # vertices promoted so far
-        self.vres = fields.field(ti.f32, shape=V)            # (V,) near-rigid residual per vertex
+        self.vres = ti.field(ti.f32, shape=V)            # (V,) near-rigid residual per vertex
         self.n_phys = sim.particle_count
         self.n_float = 0
         self.calibration_path = None
         # self-collision of the loose layer (allocated once, used while there is one)
         self.sc = SelfCollision(n, SC_MAX_PAIRS) if self.cfg.self_collision else None
-        self.loose = fields.field(ti.i32, shape=n)       # (N,) 1 for a loose particle
-        self.rest_x = fields.vector(3, ti.f32, shape=n)
+        self.loose = ti.field(ti.i32, shape=n)       # (N,) 1 for a loose particle
+        self.rest_x = ti.Vector.field(3, ti.f32, shape=n)
         rest = np.zeros((n, 3), np.float32)
         rest[:len(sim.rest_x)] = sim.rest_x
         self.rest_x.from_numpy(rest)

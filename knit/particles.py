@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ti_kernels import fields
 from ti_kernels.springs import LANES, ROW_MIN, SLOTS
 
 MIN_RUN = 8      # alike rows a block needs (a shorter run is visited particle by particle)
@@ -326,40 +325,40 @@ class ParticleModel:
         self.capacity_particles, self.capacity_springs = n, m
         e = 2 * m + (ROW_MIN + 1) * n  # CSR entries: both ends of each spring, plus padding
         self.capacity_entries = e
-        self.x = fields.vector(3, ti.f32, shape=n)        # (N,) vec3 f32, m, positions
-        self.v = fields.vector(3, ti.f32, shape=n)        # (N,) vec3 f32, m/s, velocities
-        self.a = fields.vector(3, ti.f32, shape=n)        # (N,) vec3 f32, m/s^2, a(t) for Verlet
-        self.v_pred = fields.vector(3, ti.f32, shape=n)   # (N,) vec3 f32, m/s, v + a dt (dashpots)
-        self.inv_mass = fields.field(ti.f32, shape=n)           # (N,) f32, 1/kg, 0 = fixed
-        self.adj_offset = fields.field(ti.i32, shape=n + 1)     # (N+1,) i32, CSR row start per particle
-        self.adj_other = fields.field(ti.i32, shape=e)          # (L,) i32, other end of each spring
-        self.adj_kr = fields.field(ti.f32, shape=e)             # (L,) f32, N, stiffness x rest length
-        self.adj_k = fields.field(ti.f32, shape=e)              # (L,) f32, N/m, stiffness (0 = pad)
-        self.spring_ij = fields.vector(2, ti.i32, shape=m)  # (M,) vec2 i32, the two particles
-        self.spring_rest = fields.field(ti.f32, shape=m)        # (M,) f32, m
-        self.spring_k = fields.field(ti.f32, shape=m)           # (M,) f32, N/m
-        self.spring_kind = fields.field(ti.i32, shape=m)        # (M,) i32, SpringType
+        self.x = ti.Vector.field(3, ti.f32, shape=n)        # (N,) vec3 f32, m, positions
+        self.v = ti.Vector.field(3, ti.f32, shape=n)        # (N,) vec3 f32, m/s, velocities
+        self.a = ti.Vector.field(3, ti.f32, shape=n)        # (N,) vec3 f32, m/s^2, a(t) for Verlet
+        self.v_pred = ti.Vector.field(3, ti.f32, shape=n)   # (N,) vec3 f32, m/s, v + a dt (dashpots)
+        self.inv_mass = ti.field(ti.f32, shape=n)           # (N,) f32, 1/kg, 0 = fixed
+        self.adj_offset = ti.field(ti.i32, shape=n + 1)     # (N+1,) i32, CSR row start per particle
+        self.adj_other = ti.field(ti.i32, shape=e)          # (L,) i32, other end of each spring
+        self.adj_kr = ti.field(ti.f32, shape=e)             # (L,) f32, N, stiffness x rest length
+        self.adj_k = ti.field(ti.f32, shape=e)              # (L,) f32, N/m, stiffness (0 = pad)
+        self.spring_ij = ti.Vector.field(2, ti.i32, shape=m)  # (M,) vec2 i32, the two particles
+        self.spring_rest = ti.field(ti.f32, shape=m)        # (M,) f32, m
+        self.spring_k = ti.field(ti.f32, shape=m)           # (M,) f32, N/m
+        self.spring_kind = ti.field(ti.i32, shape=m)        # (M,) i32, SpringType
         # the force kernel's blocks of alike rows (Blocks; at most n / 8: a run of
         # L >= LANES particles makes ceil(L / LANES) <= L / 8 blocks)
         cb = n // 8 + 1
-        self.blk_start = fields.field(ti.i32, shape=cb)          # (R,) i32, first particle
-        self.blk_first = fields.field(ti.i32, shape=cb)          # (R,) i32, first lane kicked
-        self.blk_last = fields.field(ti.i32, shape=cb)           # (R,) i32, past the last one
-        self.blk_offset = fields.field(ti.i32, shape=(cb, SLOTS))  # (R, SLOTS) i32, neighbour - self
+        self.blk_start = ti.field(ti.i32, shape=cb)          # (R,) i32, first particle
+        self.blk_first = ti.field(ti.i32, shape=cb)          # (R,) i32, first lane kicked
+        self.blk_last = ti.field(ti.i32, shape=cb)           # (R,) i32, past the last one
+        self.blk_offset = ti.field(ti.i32, shape=(cb, SLOTS))  # (R, SLOTS) i32, neighbour - self
         blk = (cb, SLOTS, LANES)
-        self.ell_kr = fields.field(ti.f32, shape=blk)   # (R, SLOTS, LANES) f32, N: k x rest
-        self.blk_k = fields.field(ti.f32, shape=(cb, SLOTS))  # (R, SLOTS) f32, N/m: entry s's k
-        self.irr_pair = fields.field(ti.i32, shape=n)   # (Q,) i32, pairs outside the blocks
-        self.irr_single = fields.field(ti.i32, shape=n)  # (S,) i32, the other particles outside
-        self.halo = fields.field(ti.u8, shape=n)   # (N,) u8, 1: outside the blocks or beside one
+        self.ell_kr = ti.field(ti.f32, shape=blk)   # (R, SLOTS, LANES) f32, N: k x rest
+        self.blk_k = ti.field(ti.f32, shape=(cb, SLOTS))  # (R, SLOTS) f32, N/m: entry s's k
+        self.irr_pair = ti.field(ti.i32, shape=n)   # (Q,) i32, pairs outside the blocks
+        self.irr_single = ti.field(ti.i32, shape=n)  # (S,) i32, the other particles outside
+        self.halo = ti.field(ti.u8, shape=n)   # (N,) u8, 1: outside the blocks or beside one
         # the rows of the particles outside the blocks, copied in visit order (pair
         # g's rows, then g + pairs's, for each of irr_pair; then irr_single's), so
         # the visits read them as one stream: (2Q + S + 1,) i32 row starts, then
         # (L,) i32 neighbours, f32 k x rest (N), f32 k (N/m)
-        self.irr_offset = fields.field(ti.i32, shape=n + 1)
-        self.irr_other = fields.field(ti.i32, shape=e)
-        self.irr_kr = fields.field(ti.f32, shape=e)
-        self.irr_k = fields.field(ti.f32, shape=e)
+        self.irr_offset = ti.field(ti.i32, shape=n + 1)
+        self.irr_other = ti.field(ti.i32, shape=e)
+        self.irr_kr = ti.field(ti.f32, shape=e)
+        self.irr_k = ti.field(ti.f32, shape=e)
         self.blocks: Blocks | None = None
         self.particle_count = 0
         self.spring_count = 0

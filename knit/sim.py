@@ -31,7 +31,6 @@ from knit.hybrid import SC_MAX_PAIRS, HybridLayers, single_layer, splits
 from knit.integrator import Integrator
 from knit.motion import Clip, load_clip
 from knit.particles import ParticleModel, stable_dt, substeps_for
-from ti_kernels import fields
 from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, select_contacts
 from ti_kernels.garment_step import (blocked_substeps, copy_in, copy_out, garment_substeps,
                                     hybrid_substeps)
@@ -101,24 +100,6 @@ class StageTimes:
         return self.remesh / total if total > 0 else 0.0
 
 
-class _NoPairs:
-    """Stand-in pair lists (never read), one per Taichi program: the kernels
-    compiled for them serve every simulation."""
-    program = None
-    instance = None
-
-    def __init__(self):
-        self.pair_count = ti.field(ti.i32, shape=1)
-        self.pair_other = ti.field(ti.i32, shape=(1, 1))
-
-
-def _no_pairs() -> _NoPairs:
-    program = ti.lang.impl.get_runtime().prog
-    if _NoPairs.program is not program:
-        _NoPairs.program, _NoPairs.instance = program, _NoPairs()
-    return _NoPairs.instance
-
-
 class Proxy:
     """The body's round-cone proxy in Taichi fields, at frame start and end.
 
@@ -132,13 +113,13 @@ class Proxy:
 
     def __init__(self, n: int):
         self.n = n
-        vec = lambda: fields.vector(3, ti.f32, shape=n)
+        vec = lambda: ti.Vector.field(3, ti.f32, shape=n)
         self.a0, self.b0, self.a1, self.b1 = vec(), vec(), vec(), vec()
-        self.ra = fields.field(ti.f32, shape=n)
-        self.rb = fields.field(ti.f32, shape=n)
-        self.move_r = fields.matrix(3, 3, ti.f32, shape=n)
-        self.move_t = fields.vector(3, ti.f32, shape=n)
-        self.bound = fields.vector(4, ti.f32, shape=n)   # (P,) vec4: ball centre m, radius m
+        self.ra = ti.field(ti.f32, shape=n)
+        self.rb = ti.field(ti.f32, shape=n)
+        self.move_r = ti.Matrix.field(3, 3, ti.f32, shape=n)
+        self.move_t = ti.Vector.field(3, ti.f32, shape=n)
+        self.bound = ti.Vector.field(4, ti.f32, shape=n)   # (P,) vec4: ball centre m, radius m
         self._end = None
 
     def begin_frame(self, a1, b1, ra, rb, bone_mats):
@@ -170,12 +151,6 @@ class KnitSim:
 
     def __init__(self, scene: Scene, clip: Clip | str | None = None, *, substeps: int | None = None,
                  ratios=None, calibrate: bool = True, remesh: bool = False):
-        # the fields allocated here go to the next simulation of the same shapes once this
-        # one is collected, their kernels compiled (ti_kernels.fields)
-        with fields.owned_by(self):
-            self._build(scene, clip, substeps, ratios, calibrate, remesh)
-
-    def _build(self, scene, clip, substeps, ratios, calibrate, remesh):
         self.scene = scene
         self.mesh = None          # knit.adaptive.AdaptiveMesh once remeshed; None: the loop lattice
         self.remesher = None
@@ -212,9 +187,9 @@ class KnitSim:
         # contact planes per particle and frame, (N, N_PLANES): vec4 (normal, offset m) at
         # the frame start and end, and the body's velocity there (vec3 m/s)
         cap = (self.model.capacity_particles, N_PLANES)
-        self.plane0 = fields.vector(4, ti.f32, shape=cap)
-        self.plane1 = fields.vector(4, ti.f32, shape=cap)
-        self.plane_v = fields.vector(3, ti.f32, shape=cap)
+        self.plane0 = ti.Vector.field(4, ti.f32, shape=cap)
+        self.plane1 = ti.Vector.field(4, ti.f32, shape=cap)
+        self.plane_v = ti.Vector.field(3, ti.f32, shape=cap)
         self.integrator = Integrator()
         # full physics runs its substeps on working copies of x and v_pred, copied in
         # and out around a frame's substeps (_working): blocked (the default), on
@@ -228,11 +203,11 @@ class KnitSim:
         # vectorises on a CPU core but would take 16x the parallelism from a GPU
         self.blocked = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self.padded = True
-        self.x4 = fields.vector(4, ti.f32, shape=self.model.capacity_particles)
-        self.v_pred4 = fields.vector(4, ti.f32, shape=self.model.capacity_particles)
-        self.xs = fields.vector(3, ti.f32, shape=self.model.capacity_particles,
+        self.x4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
+        self.v_pred4 = ti.Vector.field(4, ti.f32, shape=self.model.capacity_particles)
+        self.xs = ti.Vector.field(3, ti.f32, shape=self.model.capacity_particles,
                                   layout=ti.Layout.SOA)
-        self.v_preds = fields.vector(3, ti.f32, shape=self.model.capacity_particles,
+        self.v_preds = ti.Vector.field(3, ti.f32, shape=self.model.capacity_particles,
                                        layout=ti.Layout.SOA)
         self.gravity = (0.0, -scene.simulation.gravity, 0.0)
         self.times = StageTimes()
@@ -749,7 +724,12 @@ class KnitSim:
     def _no_pairs(self):
         """Stand-in pair lists when self-collision is off (never read: the
         kernel's self_collide flag is static)."""
-        return _no_pairs()
+        if not hasattr(self, "_empty_sc"):
+            class _Empty:
+                pair_count = ti.field(ti.i32, shape=1)
+                pair_other = ti.field(ti.i32, shape=(1, 1))
+            self._empty_sc = _Empty()
+        return self._empty_sc
 
     # ---- layers
     @property

@@ -41,8 +41,6 @@ against 27 separate bucket look-ups.
 import numpy as np
 import taichi as ti
 
-from ti_kernels import fields
-
 vec3 = ti.types.vector(3, ti.f32)
 
 SCAN_BLOCK = 1024   # buckets per serial run of the prefix sum; blocks run in parallel
@@ -306,24 +304,24 @@ class SelfCollision:
             raise ValueError(f"SelfCollision: table_size must be a power of two >= 4, got {t}")
         self.capacity, self.max_pairs, self.table_size = n, int(max_pairs), t
         # hash grid
-        self.cell_count = fields.field(ti.i32, shape=t)          # (T,) i32, active particles per bucket
-        self.cell_start = fields.field(ti.i32, shape=t + 1)      # (T+1,) i32, bucket starts in sorted_id
-        self.block_sum = fields.field(ti.i32, shape=-(-t // SCAN_BLOCK))  # (T/B,) i32, scan scratch
-        self.cell = fields.vector(3, ti.i32, shape=n)      # (N,) ivec3, cell key (cell = radius)
-        self.bucket = fields.field(ti.i32, shape=n)              # (N,) i32, bucket of each particle
-        self.slot = fields.field(ti.i32, shape=n)                # (N,) i32, its rank in the bucket
-        self.sorted_id = fields.field(ti.i32, shape=n)           # (N,) i32, particle ids by bucket
-        self.sorted_x = fields.vector(3, ti.f32, shape=n)  # (N,) vec3 f32, m, x by bucket
-        self.sorted_rest = fields.vector(3, ti.f32, shape=n)  # (N,) vec3 f32, m, rest_x by bucket
-        self.sorted_cell = fields.vector(3, ti.i32, shape=n)  # (N,) ivec3, cell by bucket
+        self.cell_count = ti.field(ti.i32, shape=t)          # (T,) i32, active particles per bucket
+        self.cell_start = ti.field(ti.i32, shape=t + 1)      # (T+1,) i32, bucket starts in sorted_id
+        self.block_sum = ti.field(ti.i32, shape=-(-t // SCAN_BLOCK))  # (T/B,) i32, scan scratch
+        self.cell = ti.Vector.field(3, ti.i32, shape=n)      # (N,) ivec3, cell key (cell = radius)
+        self.bucket = ti.field(ti.i32, shape=n)              # (N,) i32, bucket of each particle
+        self.slot = ti.field(ti.i32, shape=n)                # (N,) i32, its rank in the bucket
+        self.sorted_id = ti.field(ti.i32, shape=n)           # (N,) i32, particle ids by bucket
+        self.sorted_x = ti.Vector.field(3, ti.f32, shape=n)  # (N,) vec3 f32, m, x by bucket
+        self.sorted_rest = ti.Vector.field(3, ti.f32, shape=n)  # (N,) vec3 f32, m, rest_x by bucket
+        self.sorted_cell = ti.Vector.field(3, ti.i32, shape=n)  # (N,) ivec3, cell by bucket
         # nearest lists before symmetrising, ascending distance
-        self.cand_count = fields.field(ti.i32, shape=n)          # (N,) i32, entries used
-        self.cand_other = fields.field(ti.i32, shape=(n, max_pairs))   # (N, K) i32, partner id
-        self.cand_dist2 = fields.field(ti.f32, shape=(n, max_pairs))   # (N, K) f32, m^2
+        self.cand_count = ti.field(ti.i32, shape=n)          # (N,) i32, entries used
+        self.cand_other = ti.field(ti.i32, shape=(n, max_pairs))   # (N, K) i32, partner id
+        self.cand_dist2 = ti.field(ti.f32, shape=(n, max_pairs))   # (N, K) f32, m^2
         # the result: symmetric pair lists
-        self.pair_count = fields.field(ti.i32, shape=n)          # (N,) i32, pairs of each particle
-        self.pair_other = fields.field(ti.i32, shape=(n, max_pairs))   # (N, K) i32, partner id
-        self.force = fields.vector(3, ti.f32, shape=n)     # (N,) vec3 f32, N, apply() scratch
+        self.pair_count = ti.field(ti.i32, shape=n)          # (N,) i32, pairs of each particle
+        self.pair_other = ti.field(ti.i32, shape=(n, max_pairs))   # (N, K) i32, partner id
+        self.force = ti.Vector.field(3, ti.f32, shape=n)     # (N,) vec3 f32, N, apply() scratch
         self.particle_count = 0
 
     def build_pairs(self, x, active, n: int, radius: float, rest_x,
