@@ -165,7 +165,6 @@ def test_blocked_frames_follow_the_unblocked_ones(ti_cpu, coarse_scene):
         for _ in range(4):
             sim.step()
         runs[blocked] = sim.model.positions()
-        del sim                    # the next one gets its fields (ti_kernels.fields)
     moved = np.abs(runs[False] - runs[False][0]).max()
     assert moved > 0.01
     # float32 rounding of the sums only, grown over 4 frames of ~100 substeps

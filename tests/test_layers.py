@@ -221,8 +221,6 @@ def test_hybrid_substeps_over_the_active_list_equal_the_flag_loop_exactly(tmp_pa
 
 def test_calibration_is_cached_by_scene_and_motion(ti_cpu, tmp_path, monkeypatch):
     monkeypatch.setenv("KNITSIM_CACHE", str(tmp_path))
-    # each simulation dropped before the next is built: the next gets its fields
-    # and compiled kernels (ti_kernels.fields)
     sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=6)
     files = sorted(tmp_path.glob("calibration-*.npz"))
     assert len(files) == 1 and sim.layers.calibration_path == files[0]

@@ -67,7 +67,6 @@ def test_yarn_view_draws_tubes_over_the_surface(ti_cpu):
             assert scene.gauge.yarn_diameter * f / 1.9 < MIN_YARN_PX      # nearest loop ~1.9 m
             assert s.yarn.n_draw == 0 and s.yarn.triangle_count == 0
         s.close()
-        s = None                   # the next one gets its simulation's fields (ti_kernels.fields)
     diff = np.abs(imgs["both"] - imgs["surface"]).sum(axis=2) > 30
     assert diff.mean() > 0.01
     # no loop drawn: the both view is the surface view (the outer layer), pixel for pixel
@@ -160,7 +159,6 @@ def test_hidden_and_back_body_faces_change_no_pixel_but_poke_through(ti_cpu, coa
                     compared += 1
         finally:
             s.close()
-            s = r = None           # dropped before the next clip's: it gets the fields (ti_kernels.fields)
     assert compared == 4 * 2 * len(cameras)
     shown = np.concatenate(shown)
     assert shown.mean() > 0.9        # the garment there; else an elbow poking out of a silhouette
