@@ -225,12 +225,13 @@ def opt_level() -> int:
     """Taichi's opt_level: $KNITSIM_OPT_LEVEL, else Taichi's default, 1.
 
     The tests run at 0 (tests/conftest.py sets it, for their subprocesses too):
-    a new simulation compiles its kernels for its own fields (a template
-    kernel is instantiated per field), and at 0 in about half the time (preview sweater at full physics, cold
-    cache: first frame 4.2-5.1 s against 9.1-9.3 s). The command line keeps 1:
-    `bench --suite core` measured ours at 101.5 ns per particle-substep at 0
-    against 66.4 ns at 1, one run each on a loaded machine (AMD EPYC, 2 cores),
-    where 6 alternating frame-time rounds in one process had given 0.91x."""
+    a new simulation compiles its kernels for its own fields (a template kernel
+    is instantiated per field), and at 0 in about half the time (preview
+    sweater at full physics, cold cache: first frame 4.2-5.1 s against
+    9.1-9.3 s). The command line keeps 1: `bench --suite core` measured ours
+    at 101.5 ns per particle-substep at 0 against 66.4 ns at 1, one run each
+    on a loaded machine (AMD EPYC, 2 cores), where 6 alternating frame-time
+    rounds in one process had given 0.91x."""
     value = os.environ.get("KNITSIM_OPT_LEVEL", "1")
     if value not in ("0", "1", "2", "3"):
         raise UsageError(f"KNITSIM_OPT_LEVEL: {value!r} is not 0, 1, 2 or 3")
