@@ -67,15 +67,14 @@ class Integrator:
         """`substeps` steps of dt with no hook: Verlet UNROLL substeps per launch;
         Euler all in one serial launch (`_euler_fused`), or with air damping one
         step at a time."""
+        g, damping = tuple(float(c) for c in gravity), float(damping)
         if self.method is not Method.VELOCITY_VERLET:
             if air_damping > 0.0:
                 for _ in range(substeps):
-                    self.step(model, dt, gravity, damping, air_damping)
+                    self.step(model, dt, g, damping, air_damping)
             else:
-                self._euler_fused(model, dt, tuple(float(c) for c in gravity), float(damping),
-                                  substeps)
+                self._euler_fused(model, dt, g, damping, substeps)
             return
-        g, damping = tuple(float(c) for c in gravity), float(damping)
         left = substeps
         while left > 0:
             chunk = UNROLL if left >= UNROLL else 1

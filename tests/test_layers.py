@@ -225,17 +225,13 @@ def test_calibration_is_cached_by_scene_and_motion(ti_cpu, tmp_path, monkeypatch
     files = sorted(tmp_path.glob("calibration-*.npz"))
     assert len(files) == 1 and sim.layers.calibration_path == files[0]
     G, D = sim.layers.dynamic_data()
-    labels = sim.layers.labels.copy()
-    del sim
     again = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=6)
     assert sorted(tmp_path.glob("calibration-*.npz")) == files     # read, not recomputed
     np.testing.assert_array_equal(again.layers.dynamic_data()[0], G)
-    np.testing.assert_array_equal(again.layers.labels, labels)
-    del again
+    np.testing.assert_array_equal(again.layers.labels, sim.layers.labels)
     other = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip="arm_raise", calibration_frames=6)
     assert len(list(tmp_path.glob("calibration-*.npz"))) == 2      # another motion, another key
     assert not np.array_equal(other.layers.dynamic_data()[0], G)
-    del other
     # the gap is the body distance: positive outside, a few cm for this ease
     assert 0.0 < np.median(G) < 0.06
     # a corrupt cache file is recomputed, not trusted
