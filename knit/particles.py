@@ -24,6 +24,7 @@ import numpy as np
 import taichi as ti
 
 from ti_kernels.springs import LANES, ROW_MIN, SLOTS
+from ti_kernels.upload import upload
 
 MIN_RUN = 8      # alike rows a block needs (a shorter run is visited particle by particle)
 
@@ -373,38 +374,32 @@ class ParticleModel:
             raise ValueError(f"refill: {n} particles / {m} springs exceed capacity "
                              f"{self.capacity_particles} / {self.capacity_springs}")
         cn, cm = self.capacity_particles, self.capacity_springs
-        self.x.from_numpy(_padded(h.x, cn, np.float32))
-        self.v.from_numpy(_padded(h.v, cn, np.float32))
-        self.a.fill(0.0)
-        self.v_pred.fill(0.0)
-        self.inv_mass.from_numpy(_padded(h.inv_mass, cn, np.float32))
         ce, used = self.capacity_entries, len(h.adj_other)
-        self.adj_offset.from_numpy(_padded(h.adj_offset, cn + 1, np.int32, fill=used))
-        self.adj_other.from_numpy(_padded(h.adj_other, ce, np.int32))
-        self.adj_kr.from_numpy(_padded(h.adj_k * h.adj_rest, ce, np.float32))
-        self.adj_k.from_numpy(_padded(h.adj_k, ce, np.float32))
-        self.spring_ij.from_numpy(_padded(h.spring_ij, cm, np.int32))
-        self.spring_rest.from_numpy(_padded(h.spring_rest, cm, np.float32, fill=1))
-        self.spring_k.from_numpy(_padded(h.spring_k, cm, np.float32))
-        self.spring_kind.from_numpy(_padded(h.spring_kind, cm, np.int32))
-        self._fill_blocks(h)
+        zeros3 = np.zeros((cn, 3), np.float32)
+        upload([(self.x, _padded(h.x, cn, np.float32)), (self.v, _padded(h.v, cn, np.float32)),
+                (self.a, zeros3), (self.v_pred, zeros3),
+                (self.inv_mass, _padded(h.inv_mass, cn, np.float32)),
+                (self.adj_offset, _padded(h.adj_offset, cn + 1, np.int32, fill=used)),
+                (self.adj_other, _padded(h.adj_other, ce, np.int32)),
+                (self.adj_kr, _padded(h.adj_k * h.adj_rest, ce, np.float32)),
+                (self.adj_k, _padded(h.adj_k, ce, np.float32)),
+                (self.spring_ij, _padded(h.spring_ij, cm, np.int32)),
+                (self.spring_rest, _padded(h.spring_rest, cm, np.float32, fill=1)),
+                (self.spring_k, _padded(h.spring_k, cm, np.float32)),
+                (self.spring_kind, _padded(h.spring_kind, cm, np.int32)),
+                *self._block_arrays(h)])             # one launch (ti_kernels.upload)
         self.particle_count, self.spring_count, self.host = n, m, h
         self.a_source = None
 
-    def _fill_blocks(self, h: ParticleArrays) -> None:
+    def _block_arrays(self, h: ParticleArrays) -> list:
         """The blocks of h's CSR (find_blocks) with their lanes' k x rest and k, the
-        rest's rows copied in visit order, and the halo."""
+        rest's rows copied in visit order, as (field, array) pairs; the halo is
+        written here (u8)."""
         b = find_blocks(h.adj_offset, h.adj_other, h.adj_k, h.pairs)
         cn, cb = self.capacity_particles, self.blk_start.shape[0]
-        self.blk_start.from_numpy(_padded(b.start, cb, np.int32))
-        self.blk_first.from_numpy(_padded(b.first, cb, np.int32))
-        self.blk_last.from_numpy(_padded(b.last, cb, np.int32))
-        self.blk_offset.from_numpy(_padded(b.offset, cb, np.int32))
         lanes = b.start[:, None] + np.arange(LANES)                   # (R, LANES): every lane read
         entry = h.adj_offset[lanes][:, None, :] + np.arange(SLOTS)[None, :, None]
         kr = h.adj_k * h.adj_rest
-        self.ell_kr.from_numpy(_padded(kr[entry].astype(np.float32), cb, np.float32))
-        self.blk_k.from_numpy(_padded(b.k, cb, np.float32))
         rows = np.concatenate([np.stack([b.pair, b.pair + h.pairs], 1).ravel(), b.single])
         length = np.diff(h.adj_offset)[rows]
         start = np.zeros(len(rows) + 1, np.int64)
@@ -412,17 +407,23 @@ class ParticleModel:
         src = np.repeat(h.adj_offset[rows], length) + np.arange(start[-1]) - np.repeat(
             start[:-1], length)                                         # CSR entry of each copy
         ce = self.capacity_entries
-        self.irr_offset.from_numpy(_padded(start, cn + 1, np.int32, fill=start[-1]))
-        self.irr_other.from_numpy(_padded(h.adj_other[src], ce, np.int32))
-        self.irr_kr.from_numpy(_padded(kr[src], ce, np.float32))
-        self.irr_k.from_numpy(_padded(h.adj_k[src], ce, np.float32))
-        self.irr_pair.from_numpy(_padded(b.pair, cn, np.int32))
-        self.irr_single.from_numpy(_padded(b.single, cn, np.int32))
         halo = np.zeros(cn, np.uint8)
         halo[rows] = 1
         halo[h.adj_other[src]] = 1
         self.halo.from_numpy(halo)
         self.blocks = b
+        return [(self.blk_start, _padded(b.start, cb, np.int32)),
+                (self.blk_first, _padded(b.first, cb, np.int32)),
+                (self.blk_last, _padded(b.last, cb, np.int32)),
+                (self.blk_offset, _padded(b.offset, cb, np.int32)),
+                (self.ell_kr, _padded(kr[entry].astype(np.float32), cb, np.float32)),
+                (self.blk_k, _padded(b.k, cb, np.float32)),
+                (self.irr_offset, _padded(start, cn + 1, np.int32, fill=start[-1])),
+                (self.irr_other, _padded(h.adj_other[src], ce, np.int32)),
+                (self.irr_kr, _padded(kr[src], ce, np.float32)),
+                (self.irr_k, _padded(h.adj_k[src], ce, np.float32)),
+                (self.irr_pair, _padded(b.pair, cn, np.int32)),
+                (self.irr_single, _padded(b.single, cn, np.int32))]
 
     @property
     def pairs(self) -> int:

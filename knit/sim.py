@@ -35,6 +35,7 @@ from ti_kernels.collision import N_PLANES, bounding_balls, max_penetration, sele
 from ti_kernels.garment_step import (blocked_substeps, copy_in, copy_out, garment_substeps,
                                     hybrid_substeps)
 from ti_kernels.self_collision import extra_stiffness
+from ti_kernels.upload import upload
 
 # Substeps per kernel launch. 2, not 4: a new simulation's first frame compiles
 # its substep kernel for its own fields (Taichi instantiates a template kernel
@@ -130,16 +131,13 @@ class Proxy:
         bone_mats = np.asarray(bone_mats, np.float64)
         if self._end is None:
             self._end = (a1, b1, bone_mats)
-            self.ra.from_numpy(np.asarray(ra, np.float32))
-            self.rb.from_numpy(np.asarray(rb, np.float32))
             self._radii = np.maximum(np.asarray(ra, np.float64), np.asarray(rb, np.float64))
         a0, b0, m0 = self._end
-        self.a0.from_numpy(a0), self.b0.from_numpy(b0)
-        self.a1.from_numpy(a1), self.b1.from_numpy(b1)
         move = bone_mats @ np.linalg.inv(m0)                  # (P,4,4) start -> end
-        self.move_r.from_numpy(move[:, :3, :3].astype(np.float32))
-        self.move_t.from_numpy(move[:, :3, 3].astype(np.float32))
-        self.bound.from_numpy(bounding_balls(a0, b0, a1, b1, self._radii))
+        upload([(self.a0, a0), (self.b0, b0), (self.a1, a1), (self.b1, b1),    # one launch
+                (self.ra, ra), (self.rb, rb), (self.move_r, move[:, :3, :3].astype(np.float32)),
+                (self.move_t, move[:, :3, 3].astype(np.float32)),
+                (self.bound, bounding_balls(a0, b0, a1, b1, self._radii))])
         self._end = (a1, b1, bone_mats)
 
     def reset(self):
