@@ -238,12 +238,28 @@ def opt_level() -> int:
     return int(value)
 
 
+def substep_unroll() -> int:
+    """Substeps per launch of a frame's substep kernel: $KNITSIM_UNROLL, else
+    knit.sim.UNROLL (2). The tests run 1 (tests/conftest.py): a new simulation
+    compiles its substep kernel for its own fields, and with 1 it compiles one
+    kernel of one step instead of two (2 steps, and 1 for an odd remainder),
+    2.5-3.5 s less per full-physics simulation on a cold cache; the frames are
+    the same bit for bit (tests/test_sim.py)."""
+    from knit.sim import UNROLL
+    value = os.environ.get("KNITSIM_UNROLL", str(UNROLL))
+    if value not in ("1", "2", "4"):
+        raise UsageError(f"KNITSIM_UNROLL: {value!r} is not 1, 2 or 4")
+    return int(value)
+
+
 def init_taichi(arch: str):
     """ti.init on the requested device; auto never picks the software Vulkan
     device for compute (it is slower than the CPU here). Taichi's own banner is
     dropped, so stdout carries only our output (`info --json | jq` works)."""
     if arch == "cuda" and not _has_cuda():
         raise UsageError("--arch: cuda is not available on this machine (no NVIDIA device)")
+    level = opt_level()
+    substep_unroll()                    # a bad value is an error before Taichi starts
     with _quiet_stdout():
         import taichi as ti
         from knit.taichi_setup import short_debug_info
@@ -254,7 +270,7 @@ def init_taichi(arch: str):
             chosen = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[arch]
         ti.init(arch=chosen, default_fp=ti.f32, offline_cache=True, log_level=ti.WARN,
                 random_seed=0, offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES,
-                opt_level=opt_level())
+                opt_level=level)
     actual = ti.lang.impl.current_cfg().arch
     if arch in ("cuda", "vulkan") and actual != chosen:
         raise UsageError(f"--arch: {arch} is not available on this machine")

@@ -23,6 +23,7 @@ import taichi as ti
 
 from knit import build_cache
 from knit.avatar import clamp_pose
+from knit.cli import substep_unroll
 from knit.config import Scene
 from knit.cuboid import build_cuboid
 from knit.garment import Garment
@@ -42,6 +43,7 @@ from ti_kernels.upload import upload
 # per field), 7 s at 2 against 18 s at 4 for the blocked kernel (preview
 # sweater, cold cache, AMD EPYC 2 cores), while a frame of the default sweater
 # runs 1.05x and 0.90x the time of 4 in two runs of alternating rounds (1: 1.23x).
+# $KNITSIM_UNROLL overrides it (knit.cli.substep_unroll: the tests run 1).
 UNROLL = 2
 # With remeshing, every field is allocated for this many times the loop
 # lattice's particles, springs and faces: the finest edge is one loop, but a
@@ -158,6 +160,7 @@ class KnitSim:
         self._worker_snapshot = None  # (V,3) the inner layer its job in flight was made from
         self.next_remesh = None   # frame of the next scheduled remesh; None: no schedule
         self._recent_ms = []      # ms of the last RECENT_FRAMES frames, remeshes left out
+        self.unroll = substep_unroll()   # substeps per launch of the substep kernels
         self.avatar = build_cache.avatar(scene.mannequin)      # once per process (shared)
         self.clip = clip if isinstance(clip, Clip) else load_clip(clip or scene.motion)
         self.garment: Garment = build_cache.garment(scene, self.avatar)   # a copy
@@ -579,7 +582,7 @@ class KnitSim:
         self.dt = self.frame_dt / self.substeps
 
     def substep_all(self, hybrid: bool | None = None) -> float:
-        """All substeps of one frame, UNROLL per launch; returns the seconds of
+        """All substeps of one frame, self.unroll per launch; returns the seconds of
         its contact generation (the `collision` stage)."""
         m, mat = self.model, self.scene.material
         if m.a_source != (self.gravity, mat.damping):
@@ -612,16 +615,16 @@ class KnitSim:
 
     # ---- the substep kernels' launches (warm_up launches each with no particle)
     def _run_substeps(self, launch):
-        """launch(s0, steps) over the frame's substeps, UNROLL per launch."""
-        s = 0
+        """launch(s0, steps) over the frame's substeps, self.unroll per launch."""
+        s, u = 0, self.unroll
         while s < self.substeps:
-            steps = UNROLL if self.substeps - s >= UNROLL else 1
+            steps = u if self.substeps - s >= u else 1
             launch(s, steps)
             s += steps
 
     def _launch_steps(self) -> list:
-        """The substeps per launch `_run_substeps` uses: UNROLL, and 1 for the remainder."""
-        return sorted({UNROLL} | ({1} if self.substeps % UNROLL else set()))
+        """The substeps per launch `_run_substeps` uses: self.unroll, and 1 for the remainder."""
+        return sorted({self.unroll} | ({1} if self.substeps % self.unroll else set()))
 
     def _contacts(self, n: int):
         m, p, sim = self.model, self.proxy, self.scene.simulation

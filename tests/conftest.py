@@ -11,6 +11,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):   # as knit/__init__.py
 # Taichi's opt_level 0 here and in the tests' subprocesses: kernels compile in
 # half the time (knit.cli.opt_level; the command line keeps Taichi's 1)
 os.environ.setdefault("KNITSIM_OPT_LEVEL", "0")
+# one substep per launch of the substep kernels: one kernel to compile per new
+# simulation, not two (knit.cli.substep_unroll; the frames are the same bit for bit)
+os.environ.setdefault("KNITSIM_UNROLL", "1")
+# the built avatars and garments (knit.build_cache) in the user's cache for every
+# test and subprocess, also those that give the calibrations a KNITSIM_CACHE of
+# their own: keyed by their inputs and source, so shared safely
+os.environ.setdefault("KNITSIM_BUILD_CACHE", str(Path(os.environ.get("XDG_CACHE_HOME")
+                                                       or Path.home() / ".cache") / "knitsim"))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 

@@ -369,10 +369,11 @@ def test_a_kernel_error_still_names_its_file_and_line(ti_cpu):
     assert "test_cli.py" in str(e.value) and "broken" in str(e.value)
 
 
-def test_a_bad_opt_level_exits_2_naming_the_variable():
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", KNITSIM_OPT_LEVEL="fast")
+@pytest.mark.parametrize("var", ["KNITSIM_OPT_LEVEL", "KNITSIM_UNROLL"])
+def test_a_bad_tuning_variable_exits_2_naming_it(var):
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", **{var: "fast"})
     r = subprocess.run([sys.executable, str(ROOT / "main.py"), "info", "--scene", PREVIEW],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and r.stdout == ""
-    assert r.stderr.count("\n") == 1 and "KNITSIM_OPT_LEVEL" in r.stderr
+    assert r.stderr.count("\n") == 1 and var in r.stderr
     assert "Traceback" not in r.stderr

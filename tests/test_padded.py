@@ -1,6 +1,7 @@
 """Full physics on padded (vec4) copies of x and v_pred (knit.sim, ti_kernels.springs.load3):
 the same numbers as on the model's vec3 fields, bit for bit (the per-particle
-gather; the blocked one, which sums in another order, is tests/test_blocks.py's)."""
+gather; the blocked one, which sums in another order, is tests/test_blocks.py's);
+and one substep per kernel launch as two."""
 import numpy as np
 import pytest
 
@@ -31,3 +32,25 @@ def test_a_new_sim_runs_padded(ti_cpu, coarse_scene):
     from knit.sim import KnitSim
     sim = KnitSim(load_scene(coarse_scene), "walk", ratios=(1.0, 0.0, 0.0))
     assert sim.padded and sim.blocked and sim.x4.n == 4 and sim.x4.shape[0] == sim.model.capacity_particles
+
+
+def test_one_substep_per_launch_equals_two_bit_for_bit(ti_cpu, coarse_scene, monkeypatch):
+    """KNITSIM_UNROLL (the tests' 1, the command line's 2): the same frames, bit
+    for bit, in the default hybrid: its settle frames run blocked full physics,
+    the rest the hybrid's substeps (an odd count's remainder launch of 1 under
+    2 is the kernel 1 runs)."""
+    from knit.sim import KnitSim
+    scene = load_scene(coarse_scene)
+    scene.simulation.settle_frames = 3              # the hybrid's frames after the settle
+    out = {}
+    for unroll in ("1", "2"):
+        monkeypatch.setenv("KNITSIM_UNROLL", unroll)
+        sim = KnitSim(scene, "walk")
+        assert sim.unroll == int(unroll) and sim.layers.active
+        for _ in range(6):
+            sim.step()
+        m = sim.model
+        out[unroll] = (m.positions(), m.velocities(), m.v_pred.to_numpy()[:m.particle_count])
+    assert np.abs(out["1"][1]).max() > 0.01                          # it moved
+    for got, want in zip(out["2"], out["1"]):
+        np.testing.assert_array_equal(got, want)
