@@ -50,3 +50,73 @@ def test_another_lattice_is_another_entry_and_old_ones_go(scene, monkeypatch):
     h = build_cache.garment(scene, av)
     assert len(h.vertices) < len(g.vertices)
     assert len(build_cache._garments) == 1          # the first one dropped
+
+
+def test_a_build_kept_on_disk_is_the_build_and_a_new_process_loads_it(scene, tmp_path,
+                                                                      monkeypatch):
+    """The second process (here: a cleared memo) unpickles what the first built,
+    bit for bit, without building again."""
+    import knit.avatar
+    import knit.garment
+    monkeypatch.setenv("KNITSIM_BUILD_CACHE", str(tmp_path))
+    build_cache.clear()
+    av = build_cache.avatar(scene.mannequin)
+    g = build_cache.garment(scene, av)
+    assert build_cache.disk_path("avatar", repr(scene.mannequin)).is_file()
+    assert len(list(tmp_path.glob("build-garment-*.pkl"))) == 1
+    assert not list(tmp_path.glob(".*partial"))
+
+    def refuse(*a, **k):
+        raise AssertionError("built again")
+    build_cache.clear()
+    monkeypatch.setattr(knit.avatar.Avatar, "__init__", refuse)    # unpickling does not call it
+    monkeypatch.setattr(knit.garment, "build_garment", refuse)
+    av2 = build_cache.avatar(scene.mannequin)
+    g2 = build_cache.garment(scene, av2)
+    np.testing.assert_array_equal(av2.mesh_v, av.mesh_v)
+    np.testing.assert_array_equal(av2.proxy_ra, av.proxy_ra)
+    with pytest.raises(ValueError):                 # read-only as a built one
+        av2.mesh_v[0, 0] = 1.0
+    for name in ("vertices", "normals", "faces", "uv", "course", "wale", "piece"):
+        np.testing.assert_array_equal(getattr(g2, name), getattr(g, name))
+    assert [list(r) for r in g2.rings] == [list(r) for r in g.rings]
+
+
+def test_a_damaged_file_is_built_again_and_another_source_is_another_file(scene, tmp_path,
+                                                                          monkeypatch):
+    monkeypatch.setenv("KNITSIM_BUILD_CACHE", str(tmp_path))
+    build_cache.clear()
+    fresh = build_cache.avatar(scene.mannequin)
+    path = build_cache.disk_path("avatar", repr(scene.mannequin))
+    path.write_bytes(path.read_bytes()[:100])       # cut short (a full disk, a killed writer)
+    build_cache.clear()
+    av = build_cache.avatar(scene.mannequin)
+    np.testing.assert_array_equal(av.mesh_v, fresh.mesh_v)
+    assert path.stat().st_size > 1000               # written whole again
+    monkeypatch.setattr(build_cache, "_source_digest", lambda: "an edited builder")
+    assert build_cache.disk_path("avatar", repr(scene.mannequin)) != path
+    monkeypatch.delenv("KNITSIM_BUILD_CACHE")        # unset: beside the calibrations
+    monkeypatch.setenv("KNITSIM_CACHE", str(tmp_path / "calibrations"))
+    assert build_cache.disk_path("avatar", "k").parent == tmp_path / "calibrations"
+
+
+def test_a_cache_that_cannot_be_written_is_skipped(scene, tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("KNITSIM_BUILD_CACHE", str(blocker / "cache"))
+    build_cache.clear()
+    av = build_cache.avatar(scene.mannequin)
+    np.testing.assert_array_equal(av.mesh_v, Avatar(scene.mannequin).mesh_v)
+
+
+def test_the_garment_reads_only_its_key_of_the_scene(scene):
+    """GARMENT_INPUTS is the key: build_garment reads nothing else of a scene
+    (else two scenes differing there would share one garment on disk)."""
+    read = set()
+
+    class Recorder:
+        def __getattr__(self, name):
+            read.add(name)
+            return getattr(scene, name)
+    build_garment(Recorder(), Avatar(scene.mannequin))
+    assert read and read <= set(build_cache.GARMENT_INPUTS), read - set(build_cache.GARMENT_INPUTS)
