@@ -67,3 +67,40 @@ def coarse_scene(tmp_path_factory):
     path = tmp_path_factory.mktemp("scenes") / "coarse.toml"
     path.write_text(COARSE_SCENE)
     return path
+
+
+# Seconds each file took in a cold `make test` (2026-12-23, AMD EPYC, 2 cores).
+# pytest-xdist's --dist loadfile hands files out by their number of tests, so a
+# heavy file with few tests (the accuracy bench's one run) came last and one
+# worker idled while the other finished it; handed out heaviest first, the
+# two workers end together. Only the order changes; a file not listed runs
+# after these.
+FILE_SECONDS = {
+    "test_layers.py": 193, "test_bench_accuracy.py": 135, "test_cli.py": 102,
+    "test_window.py": 96, "test_render.py": 79, "test_remesh_sim.py": 66,
+    "test_stability.py": 60, "test_sim.py": 47, "test_padded.py": 30, "test_physics.py": 42,
+    "test_illustrate.py": 37, "test_guard.py": 36, "test_blocks.py": 36, "test_remesh.py": 34,
+    "test_budget.py": 27, "test_loops.py": 26, "test_build_cache.py": 20,
+    "test_determinism.py": 16, "test_parsers.py": 11, "test_garment.py": 11, "test_gap.py": 10,
+    "test_avatar.py": 10, "test_demo_ui.py": 9, "test_collision.py": 8,
+}
+
+
+def pytest_xdist_make_scheduler(config, log):
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class HeaviestFirst(LoadFileScheduling):
+        _ordered = False
+
+        def _assign_work_unit(self, node):
+            if not self._ordered:            # the queue is complete at the first hand-out
+                weight = lambda scope: FILE_SECONDS.get(Path(scope.split("::")[0]).name, 0)
+                units = sorted(self.workqueue.items(), key=lambda kv: -weight(kv[0]))
+                self.workqueue.clear()
+                self.workqueue.update(units)
+                self._ordered = True
+            super()._assign_work_unit(node)
+
+    return HeaviestFirst(config, log)

@@ -130,11 +130,14 @@ def test_hidden_and_back_body_faces_change_no_pixel_but_poke_through(ti_cpu, coa
     scene.simulation.settle_frames = 8
     scene.layers.ratios = [1.0, 0.0, 0.0]            # full physics: no calibration pass
     compared, shown = 0, []
-    for clip in available_clips():
-        s = Session(scene, clip, size=(240, 180), show_window=False, view="surface")
-        try:
-            r = s.renderer
-            assert 0.3 < r.n_hidden_faces / len(r.body_faces) < 0.6
+    clips = available_clips()
+    s = Session(scene, clips[0], size=(240, 180), show_window=False, view="surface")
+    try:
+        r = s.renderer
+        assert 0.3 < r.n_hidden_faces / len(r.body_faces) < 0.6
+        for clip in clips:                   # one simulation, from rest for each clip
+            s.sim.set_clip(clip)
+            s.sim.reset()
             for frame in range(1, 8 + 16):
                 s.advance()
                 if frame not in (8 + 7, 8 + 15):     # t = 0.7 s and 1.5 s of the clip
@@ -157,8 +160,8 @@ def test_hidden_and_back_body_faces_change_no_pixel_but_poke_through(ti_cpu, coa
                     red = culled[:, :, 0] > culled[:, :, 1] + 25                 # the garment's colour
                     shown.append(red[diff])
                     compared += 1
-        finally:
-            s.close()
+    finally:
+        s.close()
     assert compared == 4 * 2 * len(cameras)
     shown = np.concatenate(shown)
     assert shown.mean() > 0.9        # the garment there; else an elbow poking out of a silhouette
