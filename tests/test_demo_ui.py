@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from knit.avatar import (BONE_COUNT, JOINT_LIMITS, Avatar, Bone, clamp_pose, euler_xyz,
+from knit.avatar import (BONE_COUNT, JOINT_LIMITS, Bone, clamp_pose, euler_xyz,
                          round_cone_sdf)
 from knit.demo_ui import (MAX_JOINT_SPEED, OrbitCamera, PoseDrag, critically_damped, follow, cursor_ray, driven_joints,
                           euler_from_matrix, pick_primitive, ray_round_cones, round_cone_mesh)
@@ -83,8 +83,15 @@ def test_cursor_ray_through_the_centre_and_the_top_edge():
     assert math.degrees(math.atan2(d[1], -d[2])) == pytest.approx(20.0)   # half the vertical fov
 
 
+def _avatar():
+    """The default mannequin (knit.build_cache: built once, read-only arrays)."""
+    from knit import build_cache
+    from knit.config import Mannequin
+    return build_cache.avatar(Mannequin())
+
+
 def test_framing_fits_the_mannequin():
-    av = Avatar()
+    av = _avatar()
     V = av.rest_mesh()[0]
     lo, hi = V.min(0), V.max(0)
     cam = OrbitCamera.framing(lo, hi, 40.0, 16 / 9)
@@ -156,7 +163,7 @@ def settle(drag, seconds=3.0, dt=1 / 30):
 
 
 def test_drag_stays_inside_the_joint_limits():
-    av = Avatar()
+    av = _avatar()
     cam = front_camera(av)
     rng = np.random.default_rng(5)
     tried = 0
@@ -183,7 +190,7 @@ def test_drag_stays_inside_the_joint_limits():
 
 
 def test_dragging_the_upper_arm_up_raises_it_towards_the_cursor():
-    av = Avatar()
+    av = _avatar()
     cam = front_camera(av)
     pose = np.zeros((BONE_COUNT, 3))
     elbow = av.joint_positions(pose)[Bone.FOREARM_L]
@@ -208,7 +215,7 @@ def test_dragging_the_upper_arm_up_raises_it_towards_the_cursor():
 
 
 def test_dragging_the_torso_sideways_twists_the_spine():
-    av = Avatar()
+    av = _avatar()
     cam = front_camera(av)
     g = grab(av, cam, (0.5, 0.55))
     drag, bone = g
@@ -226,7 +233,7 @@ def test_dragging_the_torso_sideways_twists_the_spine():
 
 
 def test_release_eases_back_to_zero_without_overshoot():
-    drag = PoseDrag(Avatar())
+    drag = PoseDrag(_avatar())
     drag.offset[Bone.FOREARM_L] = [-1.0, 0.2, 0.1]
     drag.release()
     prev = np.abs(drag.offset).max()

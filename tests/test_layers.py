@@ -15,12 +15,11 @@ PREVIEW = ROOT / "assets" / "scenes" / "preview.toml"
 
 @pytest.fixture(scope="module")
 def preview_mesh():
-    from knit.avatar import Avatar
+    from knit import build_cache
     from knit.config import load_scene
-    from knit.garment import build_garment
     scene = load_scene(PREVIEW)
-    avatar = Avatar(scene.mannequin)
-    g = build_garment(scene, avatar)
+    avatar = build_cache.avatar(scene.mannequin)     # the builds the simulations start from
+    g = build_cache.garment(scene, avatar)
     off, nbr = L.vertex_adjacency(g.faces, g.vertex_count)
     return scene, avatar, g, off, nbr
 

@@ -42,6 +42,7 @@ def test_one_substep_per_launch_equals_two_bit_for_bit(ti_cpu, coarse_scene, mon
     from knit.sim import KnitSim
     scene = load_scene(coarse_scene)
     scene.simulation.settle_frames = 3              # the hybrid's frames after the settle
+    scene.layers.calibration_frames = 4             # any division will do
     out = {}
     for unroll in ("1", "2"):
         monkeypatch.setenv("KNITSIM_UNROLL", unroll)

@@ -329,9 +329,10 @@ def sweater():
     floating sleeves, tight elsewhere (a stand-in for the calibrated labels)."""
     from knit.adaptive import GarmentRemesher, params_from_scene
     from knit.config import load_scene
-    from knit.garment import Piece, build_garment
+    from knit import build_cache
+    from knit.garment import Piece
     scene = load_scene()
-    g = build_garment(scene)
+    g = build_cache.garment(scene, build_cache.avatar(scene.mannequin))   # a copy, kept on disk
     labels = np.full(g.vertex_count, Layer.TIGHT, np.int8)
     labels[(g.piece == Piece.BODY) & (g.course < 20)] = Layer.LOOSE
     labels[(g.piece == Piece.SLEEVE_L) | (g.piece == Piece.SLEEVE_R)] = Layer.FLOATING
