@@ -11,14 +11,15 @@ cannot change another simulation's body); each simulation gets its own deep
 copy of the garment. The least recently used entries go past MAX_ENTRIES.
 
 Both are kept on disk too (`build-<kind>-<key>.pkl` in $KNITSIM_BUILD_CACHE,
-else `knit.layers.cache_dir()`, beside the layers' calibrations), so a new process starts from them (the
-preview sweater 5 s sooner, the default one 9 s, AMD EPYC; the tests' and a
-user's every command). The key hashes the inputs (the measurements; the scene
-without its [layers]), the source of the modules that build them (knit/avatar.py,
-knit/garment.py, knit/config.py), numpy's and Python's versions and
-DISK_VERSION: an edit to the builder is a new key, never a stale body. A file
-that does not load is built again and rewritten; a cache that cannot be
-written is skipped. Unpickled bit for bit, so a loaded build is the build.
+else `knit.layers.cache_dir()`, beside the layers' calibrations), so a new
+process starts from them (the preview sweater 5 s sooner, the default one
+9 s, AMD EPYC: every command after the first, and the tests' subprocesses).
+The key hashes the inputs (the measurements; GARMENT_INPUTS of the scene),
+the source of the modules that build them (SOURCES), numpy's and Python's
+versions and DISK_VERSION: an edit to a builder is a new key, never a stale
+body. A file that does not load is built again and rewritten; a cache that
+cannot be written is skipped. Unpickled bit for bit, so a loaded build is
+the build.
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ MAX_ENTRIES = 4          # per kind: the scaling sweep's large lattices do not p
 DISK_VERSION = 1         # bump when what a build holds changes outside the hashed sources
 SOURCES = ("avatar.py", "garment.py", "config.py")     # in knit/: what the builds depend on
 GARMENT_INPUTS = ("mannequin", "gauge", "ease")        # what build_garment reads of a scene
+MAX_DISK_FILES = 32      # builds kept on disk; the least recently used go (the scaling sweep's)
 
 _avatars: OrderedDict = OrderedDict()     # repr(mannequin) -> Avatar
 _garments: OrderedDict = OrderedDict()    # (scene key, avatar key) -> Garment
@@ -76,7 +78,9 @@ def _on_disk(kind: str, key, make):
     path = disk_path(kind, key)
     try:
         with open(path, "rb") as f:
-            return pickle.load(f)
+            value = pickle.load(f)
+        os.utime(path)       # recently used
+        return value
     except Exception:        # absent, unreadable, truncated or from another class layout
         pass
     value = make()
@@ -90,9 +94,25 @@ def _on_disk(kind: str, key, make):
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        _prune(path.parent)
     except OSError:
         pass
     return value
+
+
+def _prune(folder: Path) -> None:
+    """Keep the MAX_DISK_FILES most recently used builds in folder."""
+    def used(p):
+        try:
+            return p.stat().st_mtime
+        except OSError:      # another process pruned it
+            return 0.0
+    files = sorted(folder.glob("build-*.pkl"), key=used, reverse=True)
+    for p in files[MAX_DISK_FILES:]:
+        try:
+            p.unlink()
+        except OSError:
+            pass
 
 
 def _freeze(obj):

@@ -120,3 +120,18 @@ def test_the_garment_reads_only_its_key_of_the_scene(scene):
             return getattr(scene, name)
     build_garment(Recorder(), Avatar(scene.mannequin))
     assert read and read <= set(build_cache.GARMENT_INPUTS), read - set(build_cache.GARMENT_INPUTS)
+
+
+def test_the_disk_keeps_the_most_recently_used_builds(scene, tmp_path, monkeypatch):
+    import os
+    monkeypatch.setenv("KNITSIM_BUILD_CACHE", str(tmp_path))
+    monkeypatch.setattr(build_cache, "MAX_DISK_FILES", 2)
+    for i, name in enumerate(("a", "b", "c")):      # c written last, a used after b
+        p = tmp_path / f"build-old-{name}.pkl"
+        p.write_bytes(b"x")
+        os.utime(p, (1000 + i, 1000 + (3 - i if name == "a" else i)))
+    build_cache.clear()
+    build_cache.avatar(scene.mannequin)             # a new build: the folder is pruned to 2
+    left = sorted(p.name for p in tmp_path.glob("build-*.pkl"))
+    assert left == sorted([build_cache.disk_path("avatar", repr(scene.mannequin)).name,
+                           "build-old-a.pkl"])
