@@ -244,7 +244,7 @@ def substep_unroll() -> int:
     compiles its substep kernel for its own fields, and with 1 it compiles one
     kernel of one step instead of two (2 steps, and 1 for an odd remainder),
     2.5-3.5 s less per full-physics simulation on a cold cache; the frames are
-    the same bit for bit (tests/test_sim.py)."""
+    the same bit for bit (tests/test_padded.py)."""
     from knit.sim import UNROLL
     value = os.environ.get("KNITSIM_UNROLL", str(UNROLL))
     if value not in ("1", "2", "4"):
