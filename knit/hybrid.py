@@ -35,6 +35,7 @@ import taichi as ti
 from knit import layers as L
 from ti_kernels.layers import sample_dynamic_data
 from ti_kernels.self_collision import SelfCollision, extra_stiffness
+from ti_kernels.upload import upload
 from ti_kernels.near_rigid import (capture_reference_lengths, edge_residual,
                                    finish_floating, predict_guides, solve_near_rigid,
                                    vertex_residual)
@@ -64,11 +65,12 @@ def single_layer(ratios) -> int:
     return int(np.argmax(ratios))
 
 
-def _fill(field, values: np.ndarray):
-    """Write values into the head of an i32 field allocated for the capacity; zeros after."""
+def _head(field, values: np.ndarray):
+    """(field, values in the head of an i32 array of the field's capacity, zeros
+    after): a pair for ti_kernels.upload."""
     out = np.zeros(field.shape[0], np.int32)
     out[:len(values)] = values
-    field.from_numpy(out)
+    return field, out
 
 
 class HybridLayers:
@@ -98,8 +100,6 @@ class HybridLayers:
         self.offset, self.nbr = L.vertex_adjacency(g.faces, self.V)
         self.vadj_offset = ti.field(ti.i32, shape=V + 1)
         self.vadj_nbr = ti.field(ti.i32, shape=max(len(self.nbr) * V // max(self.V, 1), 1))
-        self.vadj_offset.from_numpy(np.pad(self.offset, (0, V + 1 - len(self.offset)), mode="edge"))
-        self.vadj_nbr.from_numpy(np.pad(self.nbr, (0, self.vadj_nbr.shape[0] - len(self.nbr))))
         self.version = 0
         self.promote = True                              # issue 8 part 2 (tests turn it off)
         self.promoted_until = np.zeros(self.V, np.int64)  # frame a promotion ends; 0: none
@@ -114,7 +114,9 @@ class HybridLayers:
         self.rest_x = ti.Vector.field(3, ti.f32, shape=n)
         rest = np.zeros((n, 3), np.float32)
         rest[:len(sim.rest_x)] = sim.rest_x
-        self.rest_x.from_numpy(rest)
+        upload([(self.vadj_offset, np.pad(self.offset, (0, V + 1 - len(self.offset)), mode="edge")),
+                (self.vadj_nbr, np.pad(self.nbr, (0, self.vadj_nbr.shape[0] - len(self.nbr)))),
+                (self.rest_x, rest)])                     # one launch
         gauge = sim.scene.gauge
         self.sc_thickness = self_collision_thickness(gauge)
         self.sc_radius = 2.5 * self.sc_thickness         # pairs are kept for a frame
@@ -177,18 +179,17 @@ class HybridLayers:
         lab_p = np.concatenate([labels, labels])          # inner = i, outer = V + i
         is_flo = lab_p == L.FLOATING
         phys, flo = np.flatnonzero(~is_flo), np.flatnonzero(is_flo)
-        _fill(self.order, np.concatenate([phys, flo]))
         # the substeps' particles: the physical ones and the floating ones a
         # spring ties to them (ascending ids), ti_kernels.garment_step.hybrid_substeps
         ij = self.sim.model.host.spring_ij
         tied = np.zeros(len(lab_p), bool)
         tied[ij[is_flo[ij[:, 0]] != is_flo[ij[:, 1]]].ravel()] = True
         act = np.flatnonzero(~is_flo | tied)
-        _fill(self.active_ids, act)
         self.n_active = len(act)
-        _fill(self.floating, np.where(is_flo, np.where(tied, 1, 2), 0))
         loose = lab_p == L.LOOSE
-        _fill(self.loose, loose)
+        upload([_head(self.order, np.concatenate([phys, flo])), _head(self.active_ids, act),
+                _head(self.floating, np.where(is_flo, np.where(tied, 1, 2), 0)),
+                _head(self.loose, loose)])                # one launch
         self.n_loose = int(loose.sum())
         self.n_phys, self.n_float = len(phys), len(flo)
         self.labels = labels.astype(np.int8)
