@@ -28,7 +28,6 @@ import hashlib
 import os
 import pickle
 import sys
-import tempfile
 from collections import OrderedDict
 from pathlib import Path
 
@@ -74,7 +73,7 @@ def disk_path(kind: str, key) -> Path:
 
 def _on_disk(kind: str, key, make):
     """make(), or the copy of it kept on disk; a build is written atomically
-    (a unique temporary, renamed: concurrent processes never see half a file)."""
+    (knit.export.atomic_write: concurrent processes never see half a file)."""
     path = disk_path(kind, key)
     try:
         with open(path, "rb") as f:
@@ -84,16 +83,10 @@ def _on_disk(kind: str, key, make):
     except Exception:        # absent, unreadable, truncated or from another class layout
         pass
     value = make()
+    from knit.export import atomic_write
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write(path, lambda p: p.write_bytes(pickle.dumps(value, pickle.HIGHEST_PROTOCOL)))
         _prune(path.parent)
     except OSError:
         pass

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -68,9 +69,14 @@ def check_file_output(path: Path, create_parent: bool = False) -> None:
 
 def atomic_write(out: Path, write) -> None:
     """write(tmp) to a temporary beside `out` (same suffix, so writers that go
-    by it still work), then rename: no partial file at `out`, ever."""
+    by it still work), then rename: no partial file at `out`, ever. The
+    temporary's name is unique, so processes writing the same file at once
+    (two test workers caching one build) never write into each other's."""
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.partial{out.suffix}")
+    fd, name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=f".partial{out.suffix}",
+                                dir=out.parent)
+    os.close(fd)
+    tmp = Path(name)
     try:
         write(tmp)
         os.replace(tmp, out)

@@ -33,6 +33,7 @@ import numpy as np
 import taichi as ti
 
 from knit import layers as L
+from knit.particles import padded
 from ti_kernels.layers import sample_dynamic_data
 from ti_kernels.self_collision import SelfCollision, extra_stiffness
 from ti_kernels.upload import upload
@@ -68,9 +69,7 @@ def single_layer(ratios) -> int:
 def _head(field, values: np.ndarray):
     """(field, values in the head of an i32 array of the field's capacity, zeros
     after): a pair for ti_kernels.upload."""
-    out = np.zeros(field.shape[0], np.int32)
-    out[:len(values)] = values
-    return field, out
+    return field, padded(values, field.shape[0], np.int32)
 
 
 class HybridLayers:

@@ -307,7 +307,9 @@ class ParticleSystemBuilder:
         return model
 
 
-def _padded(a: np.ndarray, length: int, dtype, fill=0) -> np.ndarray:
+def padded(a: np.ndarray, length: int, dtype, fill=0) -> np.ndarray:
+    """a as dtype in the head of an array of `length` rows (a field's
+    capacity), `fill` after."""
     out = np.full((length,) + a.shape[1:], fill, dtype)
     out[:len(a)] = a
     return out
@@ -376,17 +378,17 @@ class ParticleModel:
         cn, cm = self.capacity_particles, self.capacity_springs
         ce, used = self.capacity_entries, len(h.adj_other)
         zeros3 = np.zeros((cn, 3), np.float32)
-        upload([(self.x, _padded(h.x, cn, np.float32)), (self.v, _padded(h.v, cn, np.float32)),
+        upload([(self.x, padded(h.x, cn, np.float32)), (self.v, padded(h.v, cn, np.float32)),
                 (self.a, zeros3), (self.v_pred, zeros3),
-                (self.inv_mass, _padded(h.inv_mass, cn, np.float32)),
-                (self.adj_offset, _padded(h.adj_offset, cn + 1, np.int32, fill=used)),
-                (self.adj_other, _padded(h.adj_other, ce, np.int32)),
-                (self.adj_kr, _padded(h.adj_k * h.adj_rest, ce, np.float32)),
-                (self.adj_k, _padded(h.adj_k, ce, np.float32)),
-                (self.spring_ij, _padded(h.spring_ij, cm, np.int32)),
-                (self.spring_rest, _padded(h.spring_rest, cm, np.float32, fill=1)),
-                (self.spring_k, _padded(h.spring_k, cm, np.float32)),
-                (self.spring_kind, _padded(h.spring_kind, cm, np.int32)),
+                (self.inv_mass, padded(h.inv_mass, cn, np.float32)),
+                (self.adj_offset, padded(h.adj_offset, cn + 1, np.int32, fill=used)),
+                (self.adj_other, padded(h.adj_other, ce, np.int32)),
+                (self.adj_kr, padded(h.adj_k * h.adj_rest, ce, np.float32)),
+                (self.adj_k, padded(h.adj_k, ce, np.float32)),
+                (self.spring_ij, padded(h.spring_ij, cm, np.int32)),
+                (self.spring_rest, padded(h.spring_rest, cm, np.float32, fill=1)),
+                (self.spring_k, padded(h.spring_k, cm, np.float32)),
+                (self.spring_kind, padded(h.spring_kind, cm, np.int32)),
                 *self._block_arrays(h)])             # one launch (ti_kernels.upload)
         self.particle_count, self.spring_count, self.host = n, m, h
         self.a_source = None
@@ -412,18 +414,18 @@ class ParticleModel:
         halo[h.adj_other[src]] = 1
         self.halo.from_numpy(halo)
         self.blocks = b
-        return [(self.blk_start, _padded(b.start, cb, np.int32)),
-                (self.blk_first, _padded(b.first, cb, np.int32)),
-                (self.blk_last, _padded(b.last, cb, np.int32)),
-                (self.blk_offset, _padded(b.offset, cb, np.int32)),
-                (self.ell_kr, _padded(kr[entry].astype(np.float32), cb, np.float32)),
-                (self.blk_k, _padded(b.k, cb, np.float32)),
-                (self.irr_offset, _padded(start, cn + 1, np.int32, fill=start[-1])),
-                (self.irr_other, _padded(h.adj_other[src], ce, np.int32)),
-                (self.irr_kr, _padded(kr[src], ce, np.float32)),
-                (self.irr_k, _padded(h.adj_k[src], ce, np.float32)),
-                (self.irr_pair, _padded(b.pair, cn, np.int32)),
-                (self.irr_single, _padded(b.single, cn, np.int32))]
+        return [(self.blk_start, padded(b.start, cb, np.int32)),
+                (self.blk_first, padded(b.first, cb, np.int32)),
+                (self.blk_last, padded(b.last, cb, np.int32)),
+                (self.blk_offset, padded(b.offset, cb, np.int32)),
+                (self.ell_kr, padded(kr[entry].astype(np.float32), cb, np.float32)),
+                (self.blk_k, padded(b.k, cb, np.float32)),
+                (self.irr_offset, padded(start, cn + 1, np.int32, fill=start[-1])),
+                (self.irr_other, padded(h.adj_other[src], ce, np.int32)),
+                (self.irr_kr, padded(kr[src], ce, np.float32)),
+                (self.irr_k, padded(h.adj_k[src], ce, np.float32)),
+                (self.irr_pair, padded(b.pair, cn, np.int32)),
+                (self.irr_single, padded(b.single, cn, np.int32))]
 
     @property
     def pairs(self) -> int:

@@ -64,7 +64,7 @@ def test_a_build_kept_on_disk_is_the_build_and_a_new_process_loads_it(scene, tmp
     g = build_cache.garment(scene, av)
     assert build_cache.disk_path("avatar", repr(scene.mannequin)).is_file()
     assert len(list(tmp_path.glob("build-garment-*.pkl"))) == 1
-    assert not list(tmp_path.glob(".*partial"))
+    assert not list(tmp_path.glob(".*partial*"))
 
     def refuse(*a, **k):
         raise AssertionError("built again")
