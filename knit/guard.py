@@ -25,6 +25,7 @@ import numpy as np
 import taichi as ti
 
 from ti_kernels.guard import copy_state, frame_health
+from ti_kernels.upload import download
 
 MAX_HALVINGS = 4
 MAX_STRAIN = 10.0           # l / rest
@@ -103,8 +104,7 @@ class Guard:
 
     def snapshot_numpy(self):
         """(x, v) of the snapshot, for tests."""
-        n = self.model.particle_count
-        return self.x.to_numpy()[:n], self.v.to_numpy()[:n]
+        return tuple(download((self.x, self.v), rows=self.model.particle_count))
 
 
 def total_mass(mass: np.ndarray) -> float:

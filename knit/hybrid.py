@@ -36,7 +36,7 @@ from knit import layers as L
 from knit.particles import padded
 from ti_kernels.layers import sample_dynamic_data
 from ti_kernels.self_collision import SelfCollision, extra_stiffness
-from ti_kernels.upload import upload
+from ti_kernels.upload import download, upload
 from ti_kernels.near_rigid import (capture_reference_lengths, edge_residual,
                                    finish_floating, predict_guides, solve_near_rigid,
                                    vertex_residual)
@@ -133,25 +133,18 @@ class HybridLayers:
         sim = self.sim
         heavy = np.asarray(transfer.argmax(axis=1)).ravel()
         base, labels = self.base_labels[heavy], self.labels[heavy]
-        for f in (self.dyn_G, self.dyn_D, self.dyn_D2):
-            a = f.to_numpy()
-            new = np.zeros_like(a)
-            new[:transfer.shape[0]] = transfer @ a[:self.V].astype(np.float64)
-            f.from_numpy(new)
+        dyn = (self.dyn_G, self.dyn_D, self.dyn_D2)
+        upload([(f, padded(transfer @ a.astype(np.float64), f.shape[0], np.float32))
+                for f, a in zip(dyn, download(dyn, rows=self.V))])
         self.V = int(transfer.shape[0])
         self.offset, self.nbr = L.vertex_adjacency(sim.faces, self.V)
         if self.V + 1 > self.vadj_offset.shape[0] or len(self.nbr) > self.vadj_nbr.shape[0]:
             raise ValueError("remap: the new mesh exceeds the lattice's one-ring capacity")
-        off = np.full(self.vadj_offset.shape[0], self.offset[-1], np.int32)
-        off[:self.V + 1] = self.offset
-        self.vadj_offset.from_numpy(off)
-        nbr = np.zeros(self.vadj_nbr.shape[0], np.int32)
-        nbr[:len(self.nbr)] = self.nbr
-        self.vadj_nbr.from_numpy(nbr)
+        upload([(self.vadj_offset, padded(self.offset, self.vadj_offset.shape[0], np.int32,
+                                          fill=self.offset[-1])),
+                (self.vadj_nbr, padded(self.nbr, self.vadj_nbr.shape[0], np.int32)),
+                (self.rest_x, padded(sim.rest_x, self.rest_x.shape[0], np.float32))])
         self.promoted_until = np.zeros(self.V, np.int64)
-        rest = np.zeros((self.rest_x.shape[0], 3), np.float32)
-        rest[:len(sim.rest_x)] = sim.rest_x
-        self.rest_x.from_numpy(rest)
         self.x_drift.fill(0.0)
         self.labels = np.full(self.V, -1, np.int8)    # every label counts as changed
         self.base_labels = base.astype(np.int8)
@@ -208,19 +201,18 @@ class HybridLayers:
             capture_reference_lengths(m.x, m.particle_count, m.adj_offset, m.adj_other,
                                       self.ref_len)
         if changed.any():                   # newly floating particles have no drift yet
-            drift = self.x_drift.to_numpy()
-            drift[:len(changed)][changed] = 0.0
-            self.x_drift.from_numpy(drift)
+            drift, = download([self.x_drift], rows=len(changed))
+            drift[changed] = 0.0
+            upload([(self.x_drift, drift)])
         if to_physics:                  # their a(t) is stale: recompute it
             m.a_source = None
 
     # ---- dynamic data
     def dynamic_data(self):
         """(G, D) per vertex, m: the gap and the detail (mean + standard deviation)."""
-        V = self.V                                    # fields may be longer (remeshed)
-        G = self.dyn_G.to_numpy()[:V]
-        Dm = self.dyn_D.to_numpy()[:V].astype(np.float64)
-        var = np.maximum(self.dyn_D2.to_numpy()[:V] - Dm * Dm, 0.0)
+        G, D, D2 = download((self.dyn_G, self.dyn_D, self.dyn_D2), rows=self.V)  # fields may
+        Dm = D.astype(np.float64)                                                # be longer
+        var = np.maximum(D2 - Dm * Dm, 0.0)
         return G.astype(np.float64), Dm + np.sqrt(var)
 
     def sample(self, rate: float, V: int | None = None):
@@ -307,12 +299,13 @@ class HybridLayers:
                 sim.step()
                 self.sample(1.0 / (k + 1))
             self.active = was
-            G, D, D2 = (f.to_numpy()[:self.V] for f in (self.dyn_G, self.dyn_D, self.dyn_D2))
+            G, D, D2 = download((self.dyn_G, self.dyn_D, self.dyn_D2), rows=self.V)
             self.calibration_path = L.save_calibration(key, G, D, D2)
             sim.reset()
         else:
-            for f, a in zip((self.dyn_G, self.dyn_D, self.dyn_D2), cached):
-                f.from_numpy(np.pad(np.asarray(a, np.float32), (0, f.shape[0] - len(a))))
+            dyn = (self.dyn_G, self.dyn_D, self.dyn_D2)
+            upload([(f, padded(np.asarray(a, np.float32), f.shape[0], np.float32))
+                    for f, a in zip(dyn, cached)])
             self.calibration_path = L.cache_dir() / f"calibration-{key}.npz"
 
     # ---- per frame (called by KnitSim.step)

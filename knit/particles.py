@@ -24,7 +24,7 @@ import numpy as np
 import taichi as ti
 
 from ti_kernels.springs import LANES, ROW_MIN, SLOTS
-from ti_kernels.upload import upload
+from ti_kernels.upload import download, upload
 
 MIN_RUN = 8      # alike rows a block needs (a shorter run is visited particle by particle)
 
@@ -437,17 +437,17 @@ class ParticleModel:
         k x rest together (the force gather reads both). The step is not
         recomputed here: that is the caller's (knit.particles.stable_dt)."""
         f = np.float32(factor)
-        for field in (self.adj_k, self.adj_kr, self.blk_k, self.ell_kr, self.irr_k, self.irr_kr):
-            field.from_numpy(field.to_numpy() * f)
+        fields = (self.adj_k, self.adj_kr, self.blk_k, self.ell_kr, self.irr_k, self.irr_kr)
+        upload([(field, a * f) for field, a in zip(fields, download(fields))])  # a launch each way
         self.a_source = None
 
     def set_state(self, x=None, v=None) -> None:
-        """Overwrite positions (N, 3) m and/or velocities (N, 3) m/s from numpy."""
-        for field, value in ((self.x, x), (self.v, v)):
-            if value is not None:
-                full = field.to_numpy()
-                full[:self.particle_count] = np.asarray(value, np.float32).reshape(-1, 3)
-                field.from_numpy(full)
+        """Overwrite positions (N, 3) m and/or velocities (N, 3) m/s from numpy:
+        the first N = particle_count rows, in one launch (ti_kernels.upload); a
+        single row is broadcast."""
+        n = self.particle_count
+        upload([(field, np.broadcast_to(np.asarray(value, np.float32).reshape(-1, 3), (n, 3)))
+                for field, value in ((self.x, x), (self.v, v)) if value is not None])
         self.a_source = None
 
     def positions(self) -> np.ndarray:

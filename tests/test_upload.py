@@ -1,4 +1,5 @@
-"""ti_kernels.upload: one launch writes what each field's from_numpy would, bit for bit."""
+"""ti_kernels.upload: one launch writes what each field's from_numpy would, and
+reads what its to_numpy would, bit for bit."""
 import numpy as np
 import pytest
 
@@ -24,10 +25,14 @@ def test_every_kind_of_field_gets_its_array_bit_for_bit(ti_cpu):
             a = bits.view(np.int32) if f.dtype == ti.i32 else bits
         arrays.append(a)
     upload(zip(fields, arrays))
-    for f, a in zip(fields, arrays):
+    from ti_kernels.upload import download
+    back = download(fields)
+    for f, a, b in zip(fields, arrays, back):
         got = f.to_numpy()
         assert got.shape == a.shape and got.dtype == a.dtype
         np.testing.assert_array_equal(got.view(np.uint32), a.view(np.uint32))
+        assert b.shape == a.shape and b.dtype == a.dtype       # and back, payloads too
+        np.testing.assert_array_equal(b.view(np.uint32), a.view(np.uint32))
 
 
 def test_the_same_fields_again_reuse_the_kernel_and_bad_input_is_refused(ti_cpu):
@@ -40,6 +45,38 @@ def test_the_same_fields_again_reuse_the_kernel_and_bad_input_is_refused(ti_cpu)
     assert len(up._scatter._primal.compiled_kernels) == before
     np.testing.assert_array_equal(f.to_numpy(), np.full(8, 2.5, np.float32))
     with pytest.raises(ValueError, match="shape"):
-        up.upload([(f, np.zeros(7))])
+        up.upload([(g, np.zeros((4, 2)))])                  # a wrong element
     with pytest.raises(TypeError, match="32-bit"):
         up.upload([(ti.field(ti.u8, shape=3), np.zeros(3))])
+
+
+def test_fewer_rows_write_only_those_and_download_reads_back(ti_cpu):
+    """An array with fewer rows than its field writes those rows and keeps the
+    rest; download returns what to_numpy would (all rows, or the first
+    `rows`), in one launch whatever the row counts."""
+    import taichi as ti
+    from ti_kernels import upload as up
+    rng = np.random.default_rng(3)
+    f, g = ti.Vector.field(3, ti.f32, shape=9), ti.Matrix.field(2, 3, ti.i32, shape=(5, 2))
+    a = rng.standard_normal((9, 3)).astype(np.float32)
+    b = rng.integers(-2**31, 2**31, size=(5, 2, 2, 3), dtype=np.int64).astype(np.int32)
+    up.upload([(f, a), (g, b)])
+    up.upload([(f, a[:4] + 1), (g, b[:2] * 0)])          # the first rows only
+    want_f, want_g = a.copy(), b.copy()
+    want_f[:4] += 1
+    want_g[:2] = 0
+    np.testing.assert_array_equal(f.to_numpy(), want_f)
+    np.testing.assert_array_equal(g.to_numpy(), want_g)
+    got = up.download([f, g])
+    assert [x.dtype for x in got] == [np.float32, np.int32]
+    np.testing.assert_array_equal(got[0], want_f)
+    np.testing.assert_array_equal(got[1], want_g)
+    before = len(up._gather._primal.compiled_kernels)
+    head = up.download([f, g], rows=[3, 1])
+    assert len(up._gather._primal.compiled_kernels) == before     # another count, the same kernel
+    np.testing.assert_array_equal(head[0], want_f[:3])
+    np.testing.assert_array_equal(head[1], want_g[:1])
+    with pytest.raises(ValueError, match="rows"):
+        up.upload([(f, np.zeros((10, 3)))])
+    with pytest.raises(ValueError, match="rows"):
+        up.download([f], rows=10)

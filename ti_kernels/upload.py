@@ -1,12 +1,24 @@
-"""Many numpy arrays into many fields in one kernel launch.
+"""Many numpy arrays into many fields, or many fields into numpy, in one launch.
 
-A field's own `from_numpy` is a template kernel instantiated per field, so a
-new simulation compiles one kernel for each field it fills (about 60 ms each
-on a cold cache, AMD EPYC: 2.6 s of a coarse simulation's 5.6 s start). Here
-the arrays travel as one buffer of 32-bit words, and one kernel, compiled once
-for the whole set, writes every field from it (bit casts: the values arrive
-bit for bit). Fields of 32-bit types only (f32, i32, u32), scalar, vector or
-matrix, any shape.
+A field's own `from_numpy` / `to_numpy` is a template kernel instantiated per
+field, so a new simulation compiled one kernel for each field it filled or
+read (about 60 ms each on a cold cache, AMD EPYC: 2.6 s of a coarse
+simulation's 5.6 s start). Here the arrays travel as one buffer of 32-bit
+words, and one kernel, compiled once for the whole set of fields, writes
+(`upload`) or reads (`download`) every field from it with bit casts: the
+values arrive bit for bit. Fields of 32-bit types only (f32, i32, u32),
+scalar, vector or matrix, any shape.
+
+Each kernel is ONE parallel loop over the elements of all its fields, each
+element finding its field by a chain of range tests (22 fields of a refill's
+sizes, cold cache, opt_level 0, AMD EPYC: 22 from_numpy 1.6-2.0 s, the upload
+as a loop per field 0.97 s, as one loop 0.63 s; 22 to_numpy 1.7-1.9 s, the
+download as a loop per field 0.93-1.06 s, as one loop 0.52-0.68 s).
+
+An array may have fewer rows (along the first axis) than its field: those
+rows are written, the rest of the field is left as it is; `download` reads
+the first `rows` rows the same way. The row counts are launch arguments, so
+another count reuses the kernel.
 """
 
 import numpy as np
@@ -15,28 +27,71 @@ import taichi as ti
 _NUMPY = {ti.f32: np.float32, ti.i32: np.int32, ti.u32: np.uint32}
 
 
+@ti.func
+def _unravel(l, shape: ti.template()):
+    """The multi-index of row-major element l of a field of `shape`."""
+    nd = ti.static(len(shape))
+    I = ti.Vector.zero(ti.i32, nd)
+    r = l
+    for d in ti.static(range(nd)):
+        axis = ti.static(nd - 1 - d)
+        if ti.static(axis == 0):
+            I[0] = r
+        else:
+            I[axis] = r % shape[axis]
+            r //= shape[axis]
+    return I
+
+
 @ti.kernel
-def _scatter(dsts: ti.template(), layout: ti.template(),
+def _scatter(dsts: ti.template(), layout: ti.template(), total: ti.i32,
              words: ti.types.ndarray(dtype=ti.u32, ndim=1),
-             start: ti.types.ndarray(dtype=ti.i64, ndim=1)):
-    """dsts[k][I] from words[start[k] + the row-major offset of I], each field's
-    elements (n, m) row-major within (layout[k] = (n, m, strides), n = 0: scalar)."""
-    for k in ti.static(range(len(dsts))):
-        f = ti.static(dsts[k])
-        n, m, strides = ti.static(layout[k])
-        for I in ti.grouped(f):
-            j = start[k]
-            for d in ti.static(range(len(strides))):
-                j += ti.cast(I[d], ti.i64) * strides[d]
-            if ti.static(n == 0):
-                f[I] = ti.bit_cast(words[j], f.dtype)
-            elif ti.static(m == 0):
-                for c in ti.static(range(n)):
-                    f[I][c] = ti.bit_cast(words[j + c], f.dtype)
-            else:
-                for r in ti.static(range(n)):
-                    for c in ti.static(range(m)):
-                        f[I][r, c] = ti.bit_cast(words[j + r * m + c], f.dtype)
+             bounds: ti.types.ndarray(dtype=ti.i32, ndim=1),
+             wstart: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+    """dsts[k][I] from words[wstart[k] + (e - bounds[k]) x size] for the elements
+    e in [bounds[k], bounds[k + 1]) (layout[k] = (n, m, shape), n = 0: scalar)."""
+    for e in range(total):
+        for k in ti.static(range(len(dsts))):
+            f = ti.static(dsts[k])
+            n, m, shape = ti.static(layout[k])
+            if bounds[k] <= e < bounds[k + 1]:
+                l = e - bounds[k]
+                j = wstart[k] + ti.cast(l, ti.i64) * ti.static(max(1, n) * max(1, m))
+                I = _unravel(l, shape)
+                if ti.static(n == 0):
+                    f[I] = ti.bit_cast(words[j], f.dtype)
+                elif ti.static(m == 0):
+                    for c in ti.static(range(n)):
+                        f[I][c] = ti.bit_cast(words[j + c], f.dtype)
+                else:
+                    for r in ti.static(range(n)):
+                        for c in ti.static(range(m)):
+                            f[I][r, c] = ti.bit_cast(words[j + r * m + c], f.dtype)
+
+
+@ti.kernel
+def _gather(srcs: ti.template(), layout: ti.template(), total: ti.i32,
+            words: ti.types.ndarray(dtype=ti.u32, ndim=1),
+            bounds: ti.types.ndarray(dtype=ti.i32, ndim=1),
+            wstart: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+    """`_scatter` the other way: words from srcs."""
+    for e in range(total):
+        for k in ti.static(range(len(srcs))):
+            f = ti.static(srcs[k])
+            n, m, shape = ti.static(layout[k])
+            if bounds[k] <= e < bounds[k + 1]:
+                l = e - bounds[k]
+                j = wstart[k] + ti.cast(l, ti.i64) * ti.static(max(1, n) * max(1, m))
+                v = f[_unravel(l, shape)]    # once: f[I][c] would load all of f[I] per c
+                if ti.static(n == 0):
+                    words[j] = ti.bit_cast(v, ti.u32)
+                elif ti.static(m == 0):
+                    for c in ti.static(range(n)):
+                        words[j + c] = ti.bit_cast(v[c], ti.u32)
+                else:
+                    for r in ti.static(range(n)):
+                        for c in ti.static(range(m)):
+                            words[j + r * m + c] = ti.bit_cast(v[r, c], ti.u32)
 
 
 def _element(f):
@@ -46,31 +101,62 @@ def _element(f):
     return (f.n, 0) if f.ndim == 1 else (f.n, f.m)
 
 
-def upload(pairs) -> None:
-    """field.from_numpy(array) for each (field, array) of pairs, in one launch.
-    Each array must have the field's shape (then its element's) and is
-    converted to the field's type as from_numpy would."""
-    pairs = list(pairs)
-    fields, layout, chunks, start, at = [], [], [], [], 0
-    for f, a in pairs:
+def _plan(fields, rows):
+    """(layout, element bounds, word starts, row shapes) of the fields' first rows."""
+    layout, bounds, wstart, shapes, e, w = [], [0], [], [], 0, 0
+    for f, r in zip(fields, rows):
         if f.dtype not in _NUMPY:
             raise TypeError(f"upload: {f.dtype} fields are not supported (32-bit types only)")
         n, m = _element(f)
         el = () if n == 0 else ((n,) if m == 0 else (n, m))
-        want = tuple(f.shape) + el
+        shape = tuple(int(d) for d in f.shape)
+        if not 0 <= r <= shape[0]:
+            raise ValueError(f"upload: {r} rows for a field of {shape[0]}")
+        count = r * int(np.prod(shape[1:], dtype=np.int64))
+        layout.append((n, m, shape))
+        wstart.append(w)
+        shapes.append((r,) + shape[1:] + el)
+        e += count
+        w += count * max(1, n) * max(1, m)
+        bounds.append(e)
+    if e >= 2 ** 31:
+        raise ValueError(f"upload: {e} elements in one launch (at most 2^31 - 1)")
+    return (tuple(layout), np.asarray(bounds, np.int32), np.asarray(wstart, np.int64),
+            shapes, w)
+
+
+def upload(pairs) -> None:
+    """field.from_numpy(array) for each (field, array) of pairs, in one launch.
+    Each array must have the field's shape (then its element's), or fewer rows
+    along the first axis (the field's other rows are kept), and is converted
+    to the field's type as from_numpy would."""
+    pairs = list(pairs)
+    if not pairs:
+        return
+    fields = [f for f, _ in pairs]
+    rows = [len(a) if np.ndim(a) else 0 for _, a in pairs]
+    layout, bounds, wstart, shapes, _ = _plan(fields, rows)
+    chunks = []
+    for (f, a), want in zip(pairs, shapes):
         a = np.ascontiguousarray(a, dtype=_NUMPY[f.dtype])
         if a.shape != want:
-            raise ValueError(f"upload: array of shape {a.shape} for a field of {want}")
-        size = max(1, n) * max(1, m)
-        strides, s = [], size
-        for d in reversed(f.shape):
-            strides.append(s)
-            s *= int(d)
-        fields.append(f)
-        layout.append((n, m, tuple(reversed(strides))))
+            raise ValueError(f"upload: array of shape {a.shape} for a field of "
+                             f"{tuple(f.shape) + want[len(f.shape):]}")
         chunks.append(a.reshape(-1).view(np.uint32))
-        start.append(at)
-        at += a.size
+    _scatter(tuple(fields), layout, int(bounds[-1]), np.concatenate(chunks), bounds, wstart)
+
+
+def download(fields, rows=None) -> list:
+    """[field.to_numpy() for field in fields], in one launch; with rows (an int
+    for all, or one per field) only the first rows rows of each."""
+    fields = list(fields)
+    if rows is None:
+        rows = [int(f.shape[0]) for f in fields]
+    elif np.ndim(rows) == 0:
+        rows = [int(rows)] * len(fields)
+    layout, bounds, wstart, shapes, size = _plan(fields, rows)
+    words = np.empty(size, np.uint32)
     if fields:
-        _scatter(tuple(fields), tuple(layout), np.concatenate(chunks),
-                 np.asarray(start, np.int64))
+        _gather(tuple(fields), layout, int(bounds[-1]), words, bounds, wstart)
+    return [words[w0:w0 + int(np.prod(s, dtype=np.int64))].view(_NUMPY[f.dtype]).reshape(s)
+            for f, w0, s in zip(fields, wstart, shapes)]
