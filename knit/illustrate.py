@@ -468,6 +468,7 @@ def stitch_swatch(chart_text: str, shape):
 def fig_stitches(ctx: Context):
     """Each stitch type's loop among the loops around it (front view, depth coloured)."""
     plt = _plt()
+    from matplotlib.collections import LineCollection
     from matplotlib.lines import Line2D
     gz, s = ctx.scene.gauge, ctx.shape
     fig, axes = plt.subplots(1, 5, figsize=(15, 4.4), gridspec_kw={"width_ratios": [3, 3, 3, 3, 5.2]})
@@ -482,14 +483,17 @@ def fig_stitches(ctx: Context):
             P = _cell_coords(pts, gz)
             curve = _spline(P, s, 8)
             seg_shown = np.repeat(shown_bp[:-1], 8)          # a segment belongs to its first point
-            for k, (p, q) in enumerate(zip(curve[:-1], curve[1:])):
-                front = p[2] + q[2] > gz.thickness * 1e3
-                if seg_shown[k]:
-                    col, lw, z = ("tab:blue", 3.5, 4) if front else ("tab:cyan", 2.5, 3)
-                else:
-                    col, lw, z = ("0.55", 2.2, 2) if front else ("0.82", 1.8, 1)
-                ax.plot([p[0], q[0]], [p[1], q[1]], color=col, lw=lw, zorder=z,
-                        solid_capstyle="round")
+            front = curve[:-1, 2] + curve[1:, 2] > gz.thickness * 1e3
+            segs = np.stack([curve[:-1, :2], curve[1:, :2]], axis=1)
+            for shown, infront, (col, lw, z) in (            # one collection per style, not
+                    (True, True, ("tab:blue", 3.5, 4)),      # a Line2D per segment (6 s)
+                    (True, False, ("tab:cyan", 2.5, 3)),
+                    (False, True, ("0.55", 2.2, 2)),
+                    (False, False, ("0.82", 1.8, 1))):
+                pick = (seg_shown == shown) & (front == infront)
+                if pick.any():
+                    ax.add_collection(LineCollection(segs[pick], colors=col, linewidths=lw,
+                                                     zorder=z, capstyle="round"))
             ax.scatter(P[shown_bp, 0], P[shown_bp, 1], s=9, c="k", zorder=5)
         for k in range(nw + 1):
             ax.axvline(k * w, color="0.9", lw=0.8, zorder=0)
