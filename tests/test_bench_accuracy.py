@@ -1,6 +1,6 @@
 """`bench --suite accuracy --quick`: the files, the bench.json schema of issue 7
 part 8, and relations that must hold whatever the machine's speed (never a
-timing against a threshold). One quick run per module (95 s, about 4 minutes on a cold Taichi cache)."""
+timing against a threshold). One quick run per module, on the coarse sweater."""
 import json
 import math
 import os
@@ -19,13 +19,17 @@ RUN_KEYS = {"name", "ratios", "remesh", "loops", "particles", "ms_per_frame", "s
 
 
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory):
+def quick(tmp_path_factory, coarse_scene):
+    """One quick run on the coarse sweater (tests/conftest.py; about 1,400 loops,
+    the preview's half): none of the relations below depends on the lattice,
+    and it takes 100 s on a cold cache, the preview's default 133 s."""
     out = tmp_path_factory.mktemp("bench_accuracy")
     env = dict(os.environ, KNITSIM_PROGRESS="0", KNITSIM_CACHE=str(out / "cache"))
     r = subprocess.run([sys.executable, str(ROOT / "main.py"), "bench", "--suite", "accuracy",
-                        "--quick", "--arch", "cpu", "--out", str(out / "bench")],
+                        "--quick", "--arch", "cpu", "--scene", str(coarse_scene),
+                        "--out", str(out / "bench")],
                        capture_output=True, text=True, env=env,
-                       timeout=1500)     # a hang guard: 190-230 s here on a cold cache
+                       timeout=1500)     # a hang guard
     assert r.returncode == 0, r.stderr[-2000:]
     return out / "bench", json.loads((out / "bench" / "bench.json").read_text()), r.stdout
 
@@ -99,7 +103,9 @@ def test_relations(quick):
         assert r["speedup"] == pytest.approx(ref_ms / r["ms_per_frame"], rel=1e-9)
         assert 0 <= r["penetration_pct"] <= 100
         assert -1 <= r["wrinkle_corr"] <= 1
-        assert 0 < r["particles"] <= r["particles_total"]
+        assert 0 <= r["particles"] <= r["particles_total"] and r["particles_total"] > 0
+        if r["ratios"][1] < 1:          # some physics; floating only may promote none
+            assert r["particles"] > 0
     ok = [r for r in d["runs"] if "ms_per_frame" in r]
     front = [r for r in ok if r["pareto"]]
     assert front and sorted(d["pareto"]) == sorted(r["name"] for r in front)

@@ -159,8 +159,9 @@ def test_scaled_stiffness_reaches_the_blocks(ti_cpu, coarse_scene):
 def test_blocked_frames_follow_the_unblocked_ones(ti_cpu, coarse_scene):
     from knit.sim import KnitSim
     runs = {}
-    for blocked in (True, False):
-        sim = KnitSim(load_scene(coarse_scene), "walk", ratios=(1.0, 0.0, 0.0))
+    sim = KnitSim(load_scene(coarse_scene), "walk", ratios=(1.0, 0.0, 0.0))
+    for blocked in (True, False):           # one simulation, reset: the same start for both
+        sim.reset()
         sim.blocked = blocked
         for _ in range(4):
             sim.step()

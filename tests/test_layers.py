@@ -219,25 +219,43 @@ def test_hybrid_substeps_over_the_active_list_equal_the_flag_loop_exactly(tmp_pa
 
 
 def test_calibration_is_cached_by_scene_and_motion(ti_cpu, tmp_path, monkeypatch):
+    """One simulation calibrates (a file written), calibrates again (the file
+    read, not recomputed), and for another motion (another key); a damaged
+    file is recomputed, not trusted."""
     monkeypatch.setenv("KNITSIM_CACHE", str(tmp_path))
     sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=6)
+    h = sim.layers
     files = sorted(tmp_path.glob("calibration-*.npz"))
-    assert len(files) == 1 and sim.layers.calibration_path == files[0]
-    G, D = sim.layers.dynamic_data()
-    again = make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=6)
+    assert len(files) == 1 and h.calibration_path == files[0]
+    G, D = h.dynamic_data()
+    labels = h.labels.copy()
+    stamp = files[0].stat().st_mtime_ns
+    for f in (h.dyn_G, h.dyn_D, h.dyn_D2):
+        f.fill(0.0)
+    def refuse():
+        raise AssertionError("calibrated again instead of reading the file")
+    with monkeypatch.context() as m:                # a recomputation steps the simulation
+        m.setattr(sim, "step", refuse)
+        h.calibrate()
     assert sorted(tmp_path.glob("calibration-*.npz")) == files     # read, not recomputed
-    np.testing.assert_array_equal(again.layers.dynamic_data()[0], G)
-    np.testing.assert_array_equal(again.layers.labels, sim.layers.labels)
-    other = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip="arm_raise", calibration_frames=6)
+    assert files[0].stat().st_mtime_ns == stamp
+    np.testing.assert_array_equal(h.dynamic_data()[0], G)
+    np.testing.assert_array_equal(h.dynamic_data()[1], D)
+    h.divide(hysteresis=False)
+    np.testing.assert_array_equal(h.labels, labels)
+    sim.set_clip("arm_raise")
+    h.calibrate()
     assert len(list(tmp_path.glob("calibration-*.npz"))) == 2      # another motion, another key
-    assert not np.array_equal(other.layers.dynamic_data()[0], G)
+    assert not np.array_equal(h.dynamic_data()[0], G)
     # the gap is the body distance: positive outside, a few cm for this ease
     assert 0.0 < np.median(G) < 0.06
     # a corrupt cache file is recomputed, not trusted
     files[0].write_bytes(b"not an npz")
-    make_sim(ti_cpu, (0.35, 0.30, 0.35), calibration_frames=6)
+    sim.set_clip("walk")
+    h.calibrate()
     with np.load(files[0]) as z:
         assert z["G"].shape == G.shape
+    np.testing.assert_array_equal(h.dynamic_data()[0], G)          # the same run, the same data
 
 
 def rigid_clip():
@@ -365,9 +383,10 @@ def test_fast_motion_promotes_failing_floating_vertices_and_demotes_them_after(t
     up = {"upperarm_l": [0, 0, 45], "upperarm_r": [0, 0, -45]}
     clip = clip_from_dict({"duration": 6.0, "key": [{"t": 0.0}, dict(t=0.3, **up),
                                                    dict(t=5.7, **up)]}, name="fling")
+    sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip=clip, calibration_frames=40)
     runs = {}
-    for promote in (False, True):
-        sim = make_sim(ti_cpu, (0.35, 0.30, 0.35), clip=clip, calibration_frames=40)
+    for promote in (False, True):           # one simulation, reset: the same start for both
+        sim.reset()
         sim.layers.promote = promote
         worst, peak = 0.0, 0
         for f in range(40):
@@ -375,10 +394,9 @@ def test_fast_motion_promotes_failing_floating_vertices_and_demotes_them_after(t
             if f >= 20:
                 worst = max(worst, float(np.percentile(sim.layers.edge_deviation(), 99)))
                 peak = max(peak, sim.layers.promoted_count)
-        runs[promote] = (worst, peak, sim)
+        runs[promote] = (worst, peak)
     assert runs[False][1] == 0 and runs[True][1] > 0
     assert runs[True][0] < runs[False][0]
-    sim = runs[True][2]
     for _ in range(PROMOTE_FRAMES + 40):          # the pose holds; a re-division comes
         sim.step()
     assert sim.layers.promoted_count == 0

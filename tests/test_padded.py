@@ -38,20 +38,30 @@ def test_one_substep_per_launch_equals_two_bit_for_bit(ti_cpu, coarse_scene, mon
     """KNITSIM_UNROLL (the tests' 1, the command line's 2): the same frames, bit
     for bit, in the default hybrid: its settle frames run blocked full physics,
     the rest the hybrid's substeps (an odd count's remainder launch of 1 under
-    2 is the kernel 1 runs)."""
-    from knit.sim import KnitSim
+    2 is the kernel 1 runs). One simulation runs both, reset in between: a
+    reset starts the same frames again."""
+    from knit.cli import substep_unroll
+    from knit.sim import UNROLL, KnitSim
+    monkeypatch.setenv("KNITSIM_UNROLL", "2")
+    assert substep_unroll() == 2
+    monkeypatch.delenv("KNITSIM_UNROLL")
+    assert substep_unroll() == UNROLL == 2                # the command line's default
+    monkeypatch.setenv("KNITSIM_UNROLL", "1")
     scene = load_scene(coarse_scene)
     scene.simulation.settle_frames = 3              # the hybrid's frames after the settle
     scene.layers.calibration_frames = 4             # any division will do
+    scene.simulation.substeps = 57                  # odd (the bound's is 56): 2 needs a remainder
+    sim = KnitSim(scene, "walk")
+    assert sim.unroll == 1 and sim.layers.active and sim.substeps == 57
     out = {}
-    for unroll in ("1", "2"):
-        monkeypatch.setenv("KNITSIM_UNROLL", unroll)
-        sim = KnitSim(scene, "walk")
-        assert sim.unroll == int(unroll) and sim.layers.active
+    for unroll in (1, 2):
+        sim.unroll = unroll
+        sim.reset()
+        assert sim._launch_steps() == ([1] if unroll == 1 else [1, 2])
         for _ in range(6):
             sim.step()
         m = sim.model
         out[unroll] = (m.positions(), m.velocities(), m.v_pred.to_numpy()[:m.particle_count])
-    assert np.abs(out["1"][1]).max() > 0.01                          # it moved
-    for got, want in zip(out["2"], out["1"]):
+    assert np.abs(out[1][1]).max() > 0.01                            # it moved
+    for got, want in zip(out[2], out[1]):
         np.testing.assert_array_equal(got, want)

@@ -6,10 +6,24 @@ from knit.config import ASSETS, load_scene
 
 
 @pytest.fixture(scope="module")
-def frame(ti_cpu):
+def preview_sim(ti_cpu):
+    """One preview simulation for the sessions below (Session(sim=...)), each
+    starting it again with reset(): what they draw does not depend on it
+    being new, and each new one compiles its kernels again (5-6 s)."""
+    from knit.sim import KnitSim
+    return KnitSim(load_scene(ASSETS / "scenes" / "preview.toml"), "walk")
+
+
+def _session(sim, **kw):
     from knit.session import Session
-    scene = load_scene(ASSETS / "scenes" / "preview.toml")
-    s = Session(scene, "walk", size=(320, 240), show_window=False, view="surface")
+    sim.reset()
+    return Session(sim.scene, "walk", show_window=False, sim=sim, **kw)
+
+
+@pytest.fixture(scope="module")
+def frame(preview_sim):
+    scene = preview_sim.scene
+    s = _session(preview_sim, size=(320, 240), view="surface")
     s.advance()
     img = s.render_frame()
     s.close()
@@ -42,17 +56,16 @@ def test_frame_shows_the_garment_and_the_body(frame):
     assert _share_near(centre, scene.render.garment_color) > 0.2
 
 
-def test_yarn_view_draws_tubes_over_the_surface(ti_cpu):
+def test_yarn_view_draws_tubes_over_the_surface(preview_sim):
     """The 'both' view adds the yarn tubes in the same mesh call: the picture
     changes where the garment is, and the extra triangles are there. From
     0.9 m the preview's 4 mm yarn is about 1.6 px wide at 320x240 (drawn);
     from the default 2 m, 0.66 px: under MIN_YARN_PX, so no tube at all."""
-    from knit.session import Session
     from knit.yarn import MIN_YARN_PX
-    scene = load_scene(ASSETS / "scenes" / "preview.toml")
+    scene = preview_sim.scene
     imgs, far = {}, {}
     for view in ("surface", "both"):
-        s = Session(scene, "walk", size=(320, 240), show_window=False, view=view)
+        s = _session(preview_sim, size=(320, 240), view=view)
         s.renderer.camera.position(0.0, 1.2, 0.9)
         s.advance()
         imgs[view] = s.render_frame().astype(np.int16)
@@ -73,13 +86,11 @@ def test_yarn_view_draws_tubes_over_the_surface(ti_cpu):
     np.testing.assert_array_equal(far["both"], far["surface"])
 
 
-def test_renderer_mesh_draws_what_ggui_scene_mesh_draws(ti_cpu):
+def test_renderer_mesh_draws_what_ggui_scene_mesh_draws(preview_sim):
     """Renderer.mesh (our packed vertex buffer and host index copy) against
     Taichi's own scene.mesh on the same fields: the same picture, in the
     yarn view with tubes and in the surface view's prefix call."""
-    from knit.session import Session
-    scene = load_scene(ASSETS / "scenes" / "preview.toml")
-    s = Session(scene, "walk", size=(320, 240), show_window=False, view="both")
+    s = _session(preview_sim, size=(320, 240), view="both")
     try:
         r = s.renderer
         r.camera.position(0.0, 1.2, 0.9)
@@ -169,13 +180,11 @@ def test_hidden_and_back_body_faces_change_no_pixel_but_poke_through(ti_cpu, coa
           f"{int(shown.sum())} of them now the garment")
 
 
-def test_body_skinned_on_the_device_is_numpy_skinning(ti_cpu):
+def test_body_skinned_on_the_device_is_numpy_skinning(preview_sim):
     """Renderer.update_posed (the skinning kernel) against Avatar.skin on a
     random pose within the limits: the same body to f32 rounding."""
     from knit.avatar import JOINT_LIMITS
-    from knit.session import Session
-    scene = load_scene(ASSETS / "scenes" / "preview.toml")
-    s = Session(scene, "walk", size=(160, 120), show_window=False, view="surface")
+    s = _session(preview_sim, size=(160, 120), view="surface")
     try:
         r = s.renderer
         rng = np.random.default_rng(3)
