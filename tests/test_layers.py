@@ -129,93 +129,96 @@ def make_sim(ti_cpu, ratios, clip=None, simulation=None, **layer_keys):
 
 
 EXACT_SCRIPT = """
-import os, sys
+import sys
 from dataclasses import replace
 import numpy as np, taichi as ti
 from knit.cli import opt_level
 ti.init(arch=ti.cpu, fast_math=False, offline_cache=True, opt_level=opt_level())
+import knit.sim as ks
 from knit.config import load_scene
-from knit.sim import KnitSim
-scene = load_scene(sys.argv[1])
-scene = replace(scene, layers=replace(scene.layers, self_collision=False))
-full = KnitSim(scene, ratios=(1.0, 0.0, 0.0))
-hyb = KnitSim(scene, ratios=(0.5, 0.0, 0.5))
-assert not full.layers.active and hyb.layers.active      # the plain kernel vs the hybrid one
-c = hyb.layers.counts()
-assert c["tight"] > 0 and c["loose"] > 0 and c["floating"] == 0
-for _ in range(28):          # the settle frames (full physics in both), then 8 hybrid ones
-    full.step()
-    hyb.step()
-a, b = full.model.positions(), hyb.model.positions()
-print("EXACT", int(np.array_equal(a, b)), int(np.array_equal(full.model.velocities(),
-      hyb.model.velocities())), float(np.abs(a - full.rest_x).max()))
+base = load_scene(sys.argv[1])
+
+# the hybrid without a floating layer against full physics: one simulation, both ways
+scene = replace(base, layers=replace(base.layers, self_collision=False))
+sim = ks.KnitSim(scene, ratios=(1.0, 0.0, 0.0))
+runs = {}
+for ratios in ((1.0, 0.0, 0.0), (0.5, 0.0, 0.5)):
+    sim.set_ratios(ratios)
+    sim.reset()
+    c = sim.layers.counts()
+    print("LAYERS", *ratios, int(sim.layers.active), c["tight"], c["floating"], c["loose"])
+    for _ in range(28):          # the settle frames (full physics in both), then 8 hybrid ones
+        sim.step()
+    runs[ratios] = sim.model.positions(), sim.model.velocities()
+(a, va), (b, vb) = runs.values()
+print("EXACT", int(np.array_equal(a, b)), int(np.array_equal(va, vb)),
+      float(np.abs(a - sim.rest_x).max()))
+
+# the hybrid substeps by the floating flag, over the active list, and on one thread
+scene = replace(base, simulation=replace(base.simulation, settle_frames=8),
+                layers=replace(base.layers, calibration_frames=30))
+sim = ks.KnitSim(scene, ratios=(0.2, 0.6, 0.2))
+ways = {"flag": (0.0, 0), "list": (1.01, 0), "serial": (1.01, 10 ** 9)}
+out = {}
+for w, (ks.LIST_SHARE, ks.SERIAL_BELOW) in ways.items():
+    sim.reset()
+    for _ in range(14):          # the settle frames, then 6 hybrid ones
+        sim.step()
+    out[w] = sim.model.positions(), sim.model.velocities()
+h = sim.layers
+print("COUNTS", sim.particle_count, h.n_phys, h.n_active, int(h.self_colliding))
+for w in ("list", "serial"):
+    print("SAME", w, int(np.array_equal(out["flag"][0], out[w][0])),
+          int(np.array_equal(out["flag"][1], out[w][1])))
+print("MOVED", float(np.abs(out["flag"][0] - sim.rest_x).max()))
 """
 
 
-def test_hybrid_without_floating_layer_equals_full_physics_exactly(tmp_path, coarse_scene):
-    """Bit for bit, with LLVM's fast-math off: with it on (the default) the two
-    kernels' sums may be reassociated differently and agree to rounding only."""
+@pytest.fixture(scope="module")
+def exact_runs(tmp_path_factory, coarse_scene):
+    """EXACT_SCRIPT's lines, keyed by their first word: in a process of its own,
+    for LLVM's fast-math off (ti.init), on the coarse sweater."""
     import os
     import subprocess
     import sys
+    cache = tmp_path_factory.mktemp("exact-cache")
     env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", PYTHONPATH=str(ROOT),
-               KNITSIM_CACHE=str(tmp_path), KNITSIM_PROGRESS="0")
+               KNITSIM_CACHE=str(cache), KNITSIM_PROGRESS="0")
     r = subprocess.run([sys.executable, "-c", EXACT_SCRIPT, str(coarse_scene)], capture_output=True,
                        text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
-    line = [x for x in r.stdout.splitlines() if x.startswith("EXACT")][0].split()
-    assert line[1] == "1" and line[2] == "1"             # positions and velocities identical
-    assert float(line[3]) > 1e-3                          # and the garment moved
+    lines = {}
+    for ln in r.stdout.splitlines():
+        if ln.split() and ln.split()[0] in ("LAYERS", "EXACT", "COUNTS", "SAME", "MOVED"):
+            lines.setdefault(ln.split()[0], []).append(ln.split()[1:])
+    return lines
 
 
-LIST_SCRIPT = """
-import sys
-import numpy as np, taichi as ti
-from knit.cli import opt_level
-ti.init(arch=ti.cpu, fast_math=False, offline_cache=True, opt_level=opt_level())
-from dataclasses import replace
-import knit.sim as ks
-from knit.config import load_scene
-scene = load_scene(sys.argv[1])
-scene = replace(scene, simulation=replace(scene.simulation, settle_frames=8),
-                layers=replace(scene.layers, calibration_frames=30))
-ways = {"flag": (0.0, 0), "list": (1.01, 0), "serial": (1.01, 10 ** 9)}
-sims = {w: ks.KnitSim(scene, ratios=(0.2, 0.6, 0.2)) for w in ways}
-for _ in range(14):          # the settle frames, then 6 hybrid ones
-    for w, sim in sims.items():
-        ks.LIST_SHARE, ks.SERIAL_BELOW = ways[w]
-        sim.step()
-h, a = sims["flag"].layers, sims["flag"].model.positions()
-print("COUNTS", sims["flag"].particle_count, h.n_phys, h.n_active, int(h.self_colliding))
-for w in ("list", "serial"):
-    s = sims[w]
-    print("SAME", w, int(np.array_equal(a, s.model.positions())),
-          int(np.array_equal(sims["flag"].model.velocities(), s.model.velocities())))
-print("MOVED", float(np.abs(a - sims["flag"].rest_x).max()))
-"""
+def test_hybrid_without_floating_layer_equals_full_physics_exactly(exact_runs):
+    """Bit for bit, with LLVM's fast-math off: with it on (the default) the two
+    kernels' sums may be reassociated differently and agree to rounding only.
+    One simulation runs full physics (the plain kernel), then 0.5/0/0.5 (the
+    hybrid's, with tight and loose layers and no floating one), reset between."""
+    (full, hyb) = exact_runs["LAYERS"]
+    assert full[3] == "0" and hyb[3] == "1"           # the plain kernel, then the hybrid one
+    tight, floating, loose = (int(v) for v in hyb[4:])
+    assert tight > 0 and loose > 0 and floating == 0
+    line = exact_runs["EXACT"][0]
+    assert line[0] == "1" and line[1] == "1"             # positions and velocities identical
+    assert float(line[2]) > 1e-3                          # and the garment moved
 
 
-def test_hybrid_substeps_over_the_active_list_equal_the_flag_loop_exactly(tmp_path, coarse_scene):
+def test_hybrid_substeps_over_the_active_list_equal_the_flag_loop_exactly(exact_runs):
     """The hybrid substeps visit either every particle (by the floating flag)
     or only the physical particles and the floating ones a spring ties to
     them, in parallel or on one thread: with a floating layer, a loose layer
     and its self-collision, all three give the same positions and velocities
     bit for bit (fast-math off, as above), though the list leaves most
-    floating particles out."""
-    import os
-    import subprocess
-    import sys
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", PYTHONPATH=str(ROOT),
-               KNITSIM_CACHE=str(tmp_path), KNITSIM_PROGRESS="0")
-    r = subprocess.run([sys.executable, "-c", LIST_SCRIPT, str(coarse_scene)], capture_output=True,
-                       text=True, env=env, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
-    out = {ln.split()[0]: ln.split()[1:] for ln in r.stdout.splitlines() if ln[:4] in ("COUN", "MOVE")}
-    n, phys, active, sc = (int(v) for v in out["COUNTS"])
+    floating particles out. One simulation runs the three ways, reset between."""
+    n, phys, active, sc = (int(v) for v in exact_runs["COUNTS"][0])
     assert sc == 1 and 0 < phys < active < 0.8 * n       # a boundary ring, most floating left out
-    same = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("SAME")]
-    assert [s[1:] for s in same] == [["list", "1", "1"], ["serial", "1", "1"]]
-    assert float(out["MOVED"][0]) > 1e-3
+    assert exact_runs["SAME"] == [["list", "1", "1"], ["serial", "1", "1"]]
+    assert float(exact_runs["MOVED"][0][0]) > 1e-3
 
 
 def test_calibration_is_cached_by_scene_and_motion(ti_cpu, tmp_path, monkeypatch):
