@@ -69,20 +69,20 @@ def coarse_scene(tmp_path_factory):
     return path
 
 
-# Seconds each file took in a cold `make test` (2026-12-23, AMD EPYC, 2 cores).
+# Seconds each file took in a cold `make test` (2026-12-24, AMD EPYC, 2 cores).
 # pytest-xdist's --dist loadfile hands files out by their number of tests, so a
 # heavy file with few tests (the accuracy bench's one run) came last and one
 # worker idled while the other finished it; handed out heaviest first, the
 # two workers end together. Only the order changes; a file not listed runs
 # after these.
 FILE_SECONDS = {
-    "test_layers.py": 193, "test_bench_accuracy.py": 135, "test_cli.py": 102,
-    "test_window.py": 96, "test_render.py": 79, "test_remesh_sim.py": 66,
-    "test_stability.py": 60, "test_sim.py": 47, "test_padded.py": 30, "test_physics.py": 42,
-    "test_illustrate.py": 37, "test_guard.py": 36, "test_blocks.py": 36, "test_remesh.py": 34,
-    "test_budget.py": 27, "test_loops.py": 26, "test_build_cache.py": 20,
-    "test_determinism.py": 16, "test_parsers.py": 11, "test_garment.py": 11, "test_gap.py": 10,
-    "test_avatar.py": 10, "test_demo_ui.py": 9, "test_collision.py": 8,
+    "test_layers.py": 140, "test_bench_accuracy.py": 128, "test_window.py": 120,
+    "test_cli.py": 104, "test_remesh_sim.py": 68, "test_stability.py": 64, "test_sim.py": 56,
+    "test_render.py": 41, "test_remesh.py": 36, "test_physics.py": 36, "test_guard.py": 33,
+    "test_blocks.py": 32, "test_illustrate.py": 25, "test_padded.py": 25,
+    "test_build_cache.py": 24, "test_loops.py": 24, "test_budget.py": 19,
+    "test_determinism.py": 13, "test_avatar.py": 11, "test_garment.py": 10, "test_gap.py": 8,
+    "test_collision.py": 8, "test_parsers.py": 7, "test_self_collision.py": 4,
 }
 
 
