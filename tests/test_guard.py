@@ -10,12 +10,26 @@ ROOT = Path(__file__).resolve().parent.parent
 PREVIEW = ROOT / "assets" / "scenes" / "preview.toml"
 
 
-@pytest.fixture()
-def sim(ti_cpu, tmp_path, monkeypatch):
-    monkeypatch.setenv("KNITSIM_CACHE", str(tmp_path))
+@pytest.fixture(scope="module")
+def built(ti_cpu):
     from knit.config import load_scene
     from knit.sim import KnitSim
-    s = KnitSim(load_scene(PREVIEW), ratios=(1.0, 0.0, 0.0))
+    return KnitSim(load_scene(PREVIEW), ratios=(1.0, 0.0, 0.0))
+
+
+@pytest.fixture()
+def sim(built):
+    """The module's simulation as new: every field refilled from its builder
+    (the springs' stiffness, x, v), the guard's record cleared, reset (the
+    step of the bound), then 6 ordinary frames. A simulation per test would
+    compile its kernels again, 5-6 s each."""
+    s = built
+    s.model.refill(s.builder)
+    g = s.guard
+    g.recoveries = g.halvings = g.good_frames = 0
+    g.warned, g.last_problem = False, ""
+    s.reset()
+    s._set_substeps(s.base_substeps)
     for _ in range(6):
         s.step()
     assert s.guard.recoveries == 0                      # ordinary frames pass the checks
