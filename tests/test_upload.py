@@ -40,9 +40,9 @@ def test_the_same_fields_again_reuse_the_kernel_and_bad_input_is_refused(ti_cpu)
     from ti_kernels import upload as up
     f, g = ti.field(ti.f32, shape=8), ti.Vector.field(3, ti.i32, shape=4)
     up.upload([(f, np.arange(8)), (g, np.ones((4, 3)))])    # converted as from_numpy would
-    before = len(up._scatter._primal.compiled_kernels)
+    before = len(up._copy._primal.compiled_kernels)
     up.upload([(f, np.full(8, 2.5)), (g, np.zeros((4, 3)))])
-    assert len(up._scatter._primal.compiled_kernels) == before
+    assert len(up._copy._primal.compiled_kernels) == before
     np.testing.assert_array_equal(f.to_numpy(), np.full(8, 2.5, np.float32))
     with pytest.raises(ValueError, match="shape"):
         up.upload([(g, np.zeros((4, 2)))])                  # a wrong element
@@ -71,9 +71,9 @@ def test_fewer_rows_write_only_those_and_download_reads_back(ti_cpu):
     assert [x.dtype for x in got] == [np.float32, np.int32]
     np.testing.assert_array_equal(got[0], want_f)
     np.testing.assert_array_equal(got[1], want_g)
-    before = len(up._gather._primal.compiled_kernels)
+    before = len(up._copy._primal.compiled_kernels)
     head = up.download([f, g], rows=[3, 1])
-    assert len(up._gather._primal.compiled_kernels) == before     # another count, the same kernel
+    assert len(up._copy._primal.compiled_kernels) == before     # another count, the same kernel
     np.testing.assert_array_equal(head[0], want_f[:3])
     np.testing.assert_array_equal(head[1], want_g[:1])
     with pytest.raises(ValueError, match="rows"):

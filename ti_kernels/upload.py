@@ -9,8 +9,9 @@ words, and one kernel, compiled once for the whole set of fields, writes
 values arrive bit for bit. Fields of 32-bit types only (f32, i32, u32),
 scalar, vector or matrix, any shape.
 
-Each kernel is ONE parallel loop over the elements of all its fields, each
-element finding its field by a chain of range tests (22 fields of a refill's
+The kernel (`_copy`, one instance per set of fields and direction) is ONE
+parallel loop over the elements of all its fields, each element finding its
+field by a chain of range tests (22 fields of a refill's
 sizes, cold cache, opt_level 0, AMD EPYC: 22 from_numpy 1.6-2.0 s, the upload
 as a loop per field 0.97 s, as one loop 0.63 s; 22 to_numpy 1.7-1.9 s, the
 download as a loop per field 0.93-1.06 s, as one loop 0.52-0.68 s).
@@ -43,55 +44,54 @@ def _unravel(l, shape: ti.template()):
     return I
 
 
+@ti.func
+def _write(f: ti.template(), I, n: ti.template(), m: ti.template(), words: ti.template(), j):
+    """f[I] from words[j:] (n, m: the element's shape, n = 0 scalar, m = 0 vector)."""
+    if ti.static(n == 0):
+        f[I] = ti.bit_cast(words[j], f.dtype)
+    elif ti.static(m == 0):
+        for c in ti.static(range(n)):
+            f[I][c] = ti.bit_cast(words[j + c], f.dtype)
+    else:
+        for r in ti.static(range(n)):
+            for c in ti.static(range(m)):
+                f[I][r, c] = ti.bit_cast(words[j + r * m + c], f.dtype)
+
+
+@ti.func
+def _read(f: ti.template(), I, n: ti.template(), m: ti.template(), words: ti.template(), j):
+    """words[j:] from f[I]."""
+    v = f[I]                      # once: f[I][c] would load all of f[I] for each c
+    if ti.static(n == 0):
+        words[j] = ti.bit_cast(v, ti.u32)
+    elif ti.static(m == 0):
+        for c in ti.static(range(n)):
+            words[j + c] = ti.bit_cast(v[c], ti.u32)
+    else:
+        for r in ti.static(range(n)):
+            for c in ti.static(range(m)):
+                words[j + r * m + c] = ti.bit_cast(v[r, c], ti.u32)
+
+
 @ti.kernel
-def _scatter(dsts: ti.template(), layout: ti.template(), total: ti.i32,
-             words: ti.types.ndarray(dtype=ti.u32, ndim=1),
-             bounds: ti.types.ndarray(dtype=ti.i32, ndim=1),
-             wstart: ti.types.ndarray(dtype=ti.i64, ndim=1)):
-    """dsts[k][I] from words[wstart[k] + (e - bounds[k]) x size] for the elements
-    e in [bounds[k], bounds[k + 1]) (layout[k] = (n, m, shape), n = 0: scalar)."""
+def _copy(fields: ti.template(), layout: ti.template(), total: ti.i32,
+          words: ti.types.ndarray(dtype=ti.u32, ndim=1),
+          bounds: ti.types.ndarray(dtype=ti.i32, ndim=1),
+          wstart: ti.types.ndarray(dtype=ti.i64, ndim=1), to_words: ti.template()):
+    """fields[k][I] from words[wstart[k] + (e - bounds[k]) x size] for the
+    elements e in [bounds[k], bounds[k + 1]) (layout[k] = (n, m, shape)), or
+    with to_words the words from the fields."""
     for e in range(total):
-        for k in ti.static(range(len(dsts))):
-            f = ti.static(dsts[k])
+        for k in ti.static(range(len(fields))):
+            f = ti.static(fields[k])
             n, m, shape = ti.static(layout[k])
             if bounds[k] <= e < bounds[k + 1]:
                 l = e - bounds[k]
                 j = wstart[k] + ti.cast(l, ti.i64) * ti.static(max(1, n) * max(1, m))
-                I = _unravel(l, shape)
-                if ti.static(n == 0):
-                    f[I] = ti.bit_cast(words[j], f.dtype)
-                elif ti.static(m == 0):
-                    for c in ti.static(range(n)):
-                        f[I][c] = ti.bit_cast(words[j + c], f.dtype)
+                if ti.static(to_words):
+                    _read(f, _unravel(l, shape), n, m, words, j)
                 else:
-                    for r in ti.static(range(n)):
-                        for c in ti.static(range(m)):
-                            f[I][r, c] = ti.bit_cast(words[j + r * m + c], f.dtype)
-
-
-@ti.kernel
-def _gather(srcs: ti.template(), layout: ti.template(), total: ti.i32,
-            words: ti.types.ndarray(dtype=ti.u32, ndim=1),
-            bounds: ti.types.ndarray(dtype=ti.i32, ndim=1),
-            wstart: ti.types.ndarray(dtype=ti.i64, ndim=1)):
-    """`_scatter` the other way: words from srcs."""
-    for e in range(total):
-        for k in ti.static(range(len(srcs))):
-            f = ti.static(srcs[k])
-            n, m, shape = ti.static(layout[k])
-            if bounds[k] <= e < bounds[k + 1]:
-                l = e - bounds[k]
-                j = wstart[k] + ti.cast(l, ti.i64) * ti.static(max(1, n) * max(1, m))
-                v = f[_unravel(l, shape)]    # once: f[I][c] would load all of f[I] per c
-                if ti.static(n == 0):
-                    words[j] = ti.bit_cast(v, ti.u32)
-                elif ti.static(m == 0):
-                    for c in ti.static(range(n)):
-                        words[j + c] = ti.bit_cast(v[c], ti.u32)
-                else:
-                    for r in ti.static(range(n)):
-                        for c in ti.static(range(m)):
-                            words[j + r * m + c] = ti.bit_cast(v[r, c], ti.u32)
+                    _write(f, _unravel(l, shape), n, m, words, j)
 
 
 def _element(f):
@@ -143,7 +143,7 @@ def upload(pairs) -> None:
             raise ValueError(f"upload: array of shape {a.shape} for a field of "
                              f"{tuple(f.shape) + want[len(f.shape):]}")
         chunks.append(a.reshape(-1).view(np.uint32))
-    _scatter(tuple(fields), layout, int(bounds[-1]), np.concatenate(chunks), bounds, wstart)
+    _copy(tuple(fields), layout, int(bounds[-1]), np.concatenate(chunks), bounds, wstart, False)
 
 
 def download(fields, rows=None) -> list:
@@ -157,6 +157,6 @@ def download(fields, rows=None) -> list:
     layout, bounds, wstart, shapes, size = _plan(fields, rows)
     words = np.empty(size, np.uint32)
     if fields:
-        _gather(tuple(fields), layout, int(bounds[-1]), words, bounds, wstart)
+        _copy(tuple(fields), layout, int(bounds[-1]), words, bounds, wstart, True)
     return [words[w0:w0 + int(np.prod(s, dtype=np.int64))].view(_NUMPY[f.dtype]).reshape(s)
             for f, w0, s in zip(fields, wstart, shapes)]
