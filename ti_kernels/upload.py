@@ -61,7 +61,7 @@ def _write(f: ti.template(), I, n: ti.template(), m: ti.template(), words: ti.te
 @ti.func
 def _read(f: ti.template(), I, n: ti.template(), m: ti.template(), words: ti.template(), j):
     """words[j:] from f[I]."""
-    v = f[I]                      # once: f[I][c] would load all of f[I] for each c
+    v = f[I]                      # the element once, then its components
     if ti.static(n == 0):
         words[j] = ti.bit_cast(v, ti.u32)
     elif ti.static(m == 0):
