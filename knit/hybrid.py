@@ -133,17 +133,18 @@ class HybridLayers:
         sim = self.sim
         heavy = np.asarray(transfer.argmax(axis=1)).ravel()
         base, labels = self.base_labels[heavy], self.labels[heavy]
-        dyn = (self.dyn_G, self.dyn_D, self.dyn_D2)
-        upload([(f, padded(transfer @ a.astype(np.float64), f.shape[0], np.float32))
-                for f, a in zip(dyn, download(dyn, rows=self.V))])
-        self.V = int(transfer.shape[0])
-        self.offset, self.nbr = L.vertex_adjacency(sim.faces, self.V)
-        if self.V + 1 > self.vadj_offset.shape[0] or len(self.nbr) > self.vadj_nbr.shape[0]:
+        V_new = int(transfer.shape[0])
+        offset, nbr = L.vertex_adjacency(sim.faces, V_new)
+        if V_new + 1 > self.vadj_offset.shape[0] or len(nbr) > self.vadj_nbr.shape[0]:
             raise ValueError("remap: the new mesh exceeds the lattice's one-ring capacity")
-        upload([(self.vadj_offset, padded(self.offset, self.vadj_offset.shape[0], np.int32,
-                                          fill=self.offset[-1])),
-                (self.vadj_nbr, padded(self.nbr, self.vadj_nbr.shape[0], np.int32)),
+        dyn = (self.dyn_G, self.dyn_D, self.dyn_D2)
+        upload([*((f, padded(transfer @ a.astype(np.float64), f.shape[0], np.float32))
+                  for f, a in zip(dyn, download(dyn, rows=self.V))),
+                (self.vadj_offset, padded(offset, self.vadj_offset.shape[0], np.int32,
+                                          fill=offset[-1])),
+                (self.vadj_nbr, padded(nbr, self.vadj_nbr.shape[0], np.int32)),
                 (self.rest_x, padded(sim.rest_x, self.rest_x.shape[0], np.float32))])
+        self.V, self.offset, self.nbr = V_new, offset, nbr
         self.promoted_until = np.zeros(self.V, np.int64)
         self.x_drift.fill(0.0)
         self.labels = np.full(self.V, -1, np.int8)    # every label counts as changed
@@ -304,8 +305,7 @@ class HybridLayers:
             sim.reset()
         else:
             dyn = (self.dyn_G, self.dyn_D, self.dyn_D2)
-            upload([(f, padded(np.asarray(a, np.float32), f.shape[0], np.float32))
-                    for f, a in zip(dyn, cached)])
+            upload([(f, padded(a, f.shape[0], np.float32)) for f, a in zip(dyn, cached)])
             self.calibration_path = L.cache_dir() / f"calibration-{key}.npz"
 
     # ---- per frame (called by KnitSim.step)

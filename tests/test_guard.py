@@ -20,16 +20,13 @@ def built(ti_cpu):
 @pytest.fixture()
 def sim(built):
     """The module's simulation as new: every field refilled from its builder
-    (the springs' stiffness, x, v), the guard's record cleared, reset (the
-    step of the bound), then 6 ordinary frames. A simulation per test would
-    compile its kernels again, 5-6 s each."""
+    (the springs' stiffness, x, v), reset (which also restores the bound's
+    step), the guard's record cleared, then 6 ordinary frames. A simulation
+    per test would compile its kernels again, 5-6 s each."""
     s = built
     s.model.refill(s.builder)
-    g = s.guard
-    g.recoveries = g.halvings = g.good_frames = 0
-    g.warned, g.last_problem = False, ""
     s.reset()
-    s._set_substeps(s.base_substeps)
+    s.guard.recoveries, s.guard.warned, s.guard.last_problem = 0, False, ""
     for _ in range(6):
         s.step()
     assert s.guard.recoveries == 0                      # ordinary frames pass the checks
