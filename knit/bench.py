@@ -1,19 +1,23 @@
 """`bench --suite core`: our two-layer particle system against Taichi's own
 cloth demo (`examples/ggui_examples/mass_spring_3d_ggui.py`, shipped in the
-taichi wheel), per particle-substep, in the same run on the same device,
-alternating the two for ROUNDS rounds (the machines are shared and noisy:
-single times wander, ratios measured side by side hold).
+taichi wheel), per particle-substep, in the same run on the same device.
 
 The peer is the demo's own source, executed unmodified except for two lines:
 its device (ours instead of the Vulkan device it would pick) and its grid size
-`n` (so n*n matches our particle count). Its `substep()` kernel is timed.
+`n` (so n*n matches our particle count). Its `substep()` kernel is timed, in a
+child process (it calls ti.init itself) kept alive for the whole run
+(`PeerProcess`): it builds the demo once and then times batches on request.
 
-Both sides are timed the same way: best of three batches, each batch as many
-substeps on each side (ours: `frames // 3` frames; the peer: that many frames'
-worth of our substeps). On these noisy machines a short batch catches a quiet
-moment more easily than a long one: timed in batches a tenth as long, our own
-frame measured 0.96x (median of 6 alternating pairs, the default sweater), so
-batches of unequal length would bias the ratio.
+The two are timed in pairs, one right after the other: one frame of ours, then
+as many substeps of the peer (the order swapped every other pair), each pair's
+ratio its own, and the reported ratio the median of the pairs'. The machines
+here are shared and noisy, and their speed wanders on a scale of seconds (the
+peer alone, batches of 219 substeps back to back for 40 s: 47 to 138 ns per
+particle-substep): a pair takes about a second, so its two halves see nearly
+the same machine, where the earlier rounds (ten frames of ours, then the peer
+in a fresh process, 20-30 s apart) saw different ones and spread from 0.72 to
+1.15 within a run. `ratio_best` (our fastest frame over the peer's fastest
+batch) is a second estimate, from the quietest moments each side caught.
 """
 from __future__ import annotations
 
@@ -23,24 +27,11 @@ import platform
 import re
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
-
-def _timed(fn, repeats: int) -> float:
-    """Seconds per call, best of three batches (machines here are shared and noisy)."""
-    import taichi as ti
-    best = float("inf")
-    for _ in range(3):
-        ti.sync()
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            fn()
-        ti.sync()
-        best = min(best, (time.perf_counter() - t0) / repeats)
-    return best
 
 
 def machine() -> dict:
@@ -48,14 +39,9 @@ def machine() -> dict:
             "cpus": os.cpu_count(), "python": platform.python_version()}
 
 
-ROUNDS = 3   # core and peer measured alternately; the ratio is the median of the rounds
-
-
 def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
              remesh: bool = False) -> dict:
-    """Our frame's physics and the peer's substep, measured alternately (the
-    peer in a fresh process each round, since it re-initialises Taichi), so
-    both see the same machine load; the reported ratio is the median round's.
+    """Our frame's physics against the peer's substeps, `frames` pairs (measure_pairs).
     remesh: full physics on the adaptive mesh (knit.adaptive)."""
     from tqdm import tqdm
     from knit.sim import KnitSim
@@ -67,30 +53,71 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
                   disable=quiet):
         sim.step()                          # compile, then let the garment settle
     frames_done = sim.frame
-    n_p, n_sub = sim.particle_count, sim.substeps
-    rounds, per_batch = [], max(1, frames // 3)
-    for _ in tqdm(range(ROUNDS), desc="bench core vs peer", unit="round", disable=quiet):
-        t_frame = _timed(sim.step, per_batch)
-        peer = run_peer_process(n_p, arch, repeats=per_batch * n_sub)   # as many substeps
-        ours = t_frame * 1e9 / (n_p * n_sub)
-        rounds.append((ours / peer["ns_per_particle_substep"], t_frame, peer))
-    ratio, t_frame, peer = sorted(rounds, key=lambda r: r[0])[len(rounds) // 2]
-    core = {"particles": n_p, "springs": sim.spring_count, "vertices": sim.vertex_count,
-            "loops": sim.garment.loop_count, "substeps": n_sub, "dt": sim.dt,
-            "ms_per_frame": t_frame * 1e3,
-            "ns_per_particle_substep": t_frame * 1e9 / (n_p * n_sub),
-            "springs_per_particle": 2.0 * sim.spring_count / n_p,
+    pairs = measure_pairs(sim, arch, frames, desc="bench core vs peer")
+    core = {"particles": sim.particle_count, "springs": sim.spring_count,
+            "vertices": sim.vertex_count, "loops": sim.garment.loop_count,
+            "substeps": sim.substeps, "dt": sim.dt, **pairs["core"],
+            "springs_per_particle": 2.0 * sim.spring_count / sim.particle_count,
             "penetration_mm": sim.penetration() * 1e3, "settle_frames": settle,
-            "frames_per_batch": per_batch,
             "frames_simulated": frames_done}
     if sim.mesh is not None:
         core["remesh"] = sim.remesh_record()
     yarn = run_yarn(sim, scene)
-    return {"machine": machine(), "arch": arch, "core": core, "yarn": yarn, "peer": peer,
-            "ratio_core_over_peer": ratio,
-            "rounds": [{"ratio": r, "core_ms_per_frame": t * 1e3,
-                        "peer_ns_per_particle_substep": p["ns_per_particle_substep"]}
-                       for r, t, p in rounds]}
+    return {"machine": machine(), "arch": arch, "core": core, "yarn": yarn,
+            "peer": pairs["peer"], "ratio_core_over_peer": pairs["ratio"],
+            "ratio_best": pairs["ratio_best"], "rounds": pairs["rounds"]}
+
+
+def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dict:
+    """`pairs` pairs of one frame of `sim` (settled and compiled) and as many
+    substeps of the peer at the same particle count, one right after the
+    other, the order swapped every other pair. Returns
+      rounds: per pair, its ratio (ours over the peer per particle-substep),
+              our frame's ms and ns per particle-substep, the peer's ns;
+      ratio: the median of the pairs' ratios;
+      ratio_best: our fastest frame over the peer's fastest batch;
+      core: ms_per_frame and ns_per_particle_substep (medians), their
+            fastest (_best), pairs;
+      peer: the demo's record (load_peer's), its times the medians."""
+    import taichi as ti
+    from tqdm import tqdm
+    n_p, n_sub = sim.particle_count, sim.substeps
+    quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
+
+    def ours() -> float:
+        ti.sync()
+        t0 = time.perf_counter()
+        sim.step()
+        ti.sync()
+        return time.perf_counter() - t0
+
+    t_ours, t_peer = [], []
+    with PeerProcess(n_p, arch) as peer:
+        for r in tqdm(range(max(1, pairs)), desc=desc, unit="pair", disable=quiet):
+            if r % 2 == 0:
+                t_ours.append(ours())
+                t_peer.append(peer.time(n_sub))
+            else:
+                t_peer.append(peer.time(n_sub))
+                t_ours.append(ours())
+        record = peer.record
+    o_ns = np.array(t_ours) * 1e9 / (n_p * n_sub)
+    p_ns = np.array(t_peer) * 1e9 / (record["particles"] * n_sub)
+    ratios = o_ns / p_ns
+    t_o, p_med = float(np.median(t_ours)), float(np.median(p_ns))
+    core = {"ms_per_frame": t_o * 1e3, "ns_per_particle_substep": t_o * 1e9 / (n_p * n_sub),
+            "ms_per_frame_best": float(min(t_ours)) * 1e3,
+            "ns_per_particle_substep_best": float(o_ns.min()), "pairs": len(t_ours)}
+    peer_rec = dict(record, substeps_per_batch=int(n_sub),
+                    ms_per_substep=p_med * record["particles"] * 1e-6,
+                    ms_per_frame=p_med * record["particles"] * 1e-6 * record["substeps"],
+                    ns_per_particle_substep=p_med,
+                    ns_per_particle_substep_best=float(p_ns.min()))
+    rounds = [{"ratio": float(q), "core_ms_per_frame": t * 1e3, "core_ns_per_particle_substep":
+               float(a), "peer_ns_per_particle_substep": float(b)}
+              for q, t, a, b in zip(ratios, t_ours, o_ns, p_ns)]
+    return {"rounds": rounds, "ratio": float(np.median(ratios)),
+            "ratio_best": float(o_ns.min() / p_ns.min()), "core": core, "peer": peer_rec}
 
 
 def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
@@ -134,21 +161,6 @@ def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=Non
             "ratio_hybrid_over_full": float(np.median(t_hyb / t_full))}
 
 
-def run_peer_process(particles: int, arch: str, repeats: int = 200) -> dict:
-    """run_peer in a child process (it calls ti.init itself); returns its record.
-    repeats: substeps per timed batch (give the number ours runs per batch)."""
-    code = ("import json, os, sys; os.environ.setdefault('TI_SKIP_VERSION_CHECK', 'ON'); "
-            f"sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r}); "
-            "from knit.bench import run_peer; "
-            f"print('KNITSIM_PEER ' + json.dumps(run_peer({int(particles)}, {arch!r}, "
-            f"{int(repeats)})))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-    for line in r.stdout.splitlines():
-        if line.startswith("KNITSIM_PEER "):
-            return json.loads(line[len("KNITSIM_PEER "):])
-    raise RuntimeError(f"peer benchmark failed: {r.stderr.strip().splitlines()[-1:]}")
-
-
 def run_yarn(sim, scene) -> dict:
     """The yarn-geometry stage on the simulated garment: bonding points,
     splines and tubes at the default level of detail, from the default camera."""
@@ -169,9 +181,14 @@ def peer_source() -> Path:
     return Path(taichi.__file__).parent / "examples" / "ggui_examples" / "mass_spring_3d_ggui.py"
 
 
-def run_peer(particles: int, arch: str, repeats: int = 200) -> dict:
-    """Taichi's cloth demo at n*n ~= particles. Re-initialises Taichi: run it in
-    its own process (run_peer_process)."""
+PEER_READY, PEER_TIME = "KNITSIM_PEER_READY ", "KNITSIM_PEER_TIME "
+
+
+def load_peer(particles: int, arch: str) -> tuple[dict, dict]:
+    """Taichi's cloth demo at n*n ~= particles, built and stepped 5 substeps:
+    (its namespace, its record: name, source, n, particles, springs,
+    springs_per_particle, substeps per its own 1/60 s frame). Runs its ti.init:
+    call it in a process of its own (PeerProcess)."""
     src = peer_source().read_text()
     n = int(round(np.sqrt(particles)))
     src, k1 = re.subn(r"^arch = .*$", f"arch = ti.{arch}", src, count=1, flags=re.M)
@@ -183,13 +200,65 @@ def run_peer(particles: int, arch: str, repeats: int = 200) -> dict:
     ns["initialize_mass_points"]()
     for _ in range(5):
         ns["substep"]()
-    t = _timed(ns["substep"], repeats)
     offsets = [tuple(int(c) for c in o) for o in ns["spring_offsets"]]
     # springs the demo evaluates (each from both ends): grid pairs at those offsets
     pairs = sum(max(n - abs(di), 0) * max(n - abs(dj), 0) for di, dj in offsets) // 2
-    substeps = int(ns["substeps"])                    # the demo's own per 1/60 s frame
-    return {"name": "taichi mass_spring_3d_ggui", "source": str(peer_source()), "n": n,
-            "substeps_per_batch": int(repeats),
-            "particles": n * n, "springs": pairs, "springs_per_particle": len(offsets),
-            "substeps": substeps, "ms_per_frame": t * 1e3 * substeps,
-            "ms_per_substep": t * 1e3, "ns_per_particle_substep": t * 1e9 / (n * n)}
+    return ns, {"name": "taichi mass_spring_3d_ggui", "source": str(peer_source()), "n": n,
+                "particles": n * n, "springs": pairs, "springs_per_particle": len(offsets),
+                "substeps": int(ns["substeps"])}
+
+
+def serve_peer(particles: int, arch: str) -> None:
+    """The child of PeerProcess: load_peer, print its record, then for each line
+    k on stdin time k substeps (synchronised) and print the seconds."""
+    import taichi as ti
+    ns, record = load_peer(particles, arch)
+    print(PEER_READY + json.dumps(record), flush=True)
+    for line in sys.stdin:
+        k = int(line)
+        ti.sync()
+        t0 = time.perf_counter()
+        for _ in range(k):
+            ns["substep"]()
+        ti.sync()
+        print(PEER_TIME + repr(time.perf_counter() - t0), flush=True)
+
+
+class PeerProcess:
+    """Taichi's cloth demo in a child process (serve_peer), alive for a `with`
+    block: `record` is its record, `time(k)` the seconds of k of its substeps.
+    Between requests it waits on its stdin and uses no CPU."""
+
+    def __init__(self, particles: int, arch: str):
+        code = ("import os, sys; os.environ.setdefault('TI_SKIP_VERSION_CHECK', 'ON'); "
+                f"sys.path.insert(0, {str(Path(__file__).resolve().parent.parent)!r}); "
+                f"from knit.bench import serve_peer; serve_peer({int(particles)}, {arch!r})")
+        self._err = tempfile.TemporaryFile(mode="w+")
+        self._proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, stderr=self._err, text=True)
+        self.record = json.loads(self._reply(PEER_READY))
+
+    def _reply(self, prefix: str) -> str:
+        for line in self._proc.stdout:              # Taichi's banner may come first
+            if line.startswith(prefix):
+                return line[len(prefix):]
+        self._proc.wait()
+        self._err.seek(0)
+        last = self._err.read().strip().splitlines()[-1:]
+        raise RuntimeError(f"peer benchmark failed: {last}")
+
+    def time(self, substeps: int) -> float:
+        self._proc.stdin.write(f"{int(substeps)}\n")
+        self._proc.stdin.flush()
+        return float(self._reply(PEER_TIME))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            self._proc.stdin.close()
+            self._proc.wait(timeout=60)
+        except (OSError, subprocess.TimeoutExpired):
+            self._proc.kill()
+        self._err.close()

@@ -73,7 +73,7 @@ class Plan:
     scaling_frames: int           # timed frames per resolution (after 2 warm-up frames)
     scaling_calibration: int      # hybrid calibration frames at a scaling resolution
     yarn_repeats: int             # yarn-geometry updates per timed batch
-    peer_rounds: int              # core/peer rounds (light run_core)
+    peer_pairs: int               # core/peer pairs (knit.bench.measure_pairs)
     quick: bool
     variants: tuple = tuple(name for name, _ in VARIANTS)   # run on the lattice and remeshed
     coarse_variants: tuple = COARSE_VARIANTS   # the variants also remeshed at COARSE
@@ -87,13 +87,13 @@ def make_plan(scene, clip, quick: bool) -> Plan:
         # on 2 cores, so --quick runs the three the budget picks among most
         # (the default hybrid, the cheapest 0/1/0, full physics): 9 simulations, not 15
         return Plan(clip_frames=15, scaling_loops=(900,), scaling_frames=2,
-                    scaling_calibration=4, yarn_repeats=5, peer_rounds=1, quick=True,
+                    scaling_calibration=4, yarn_repeats=5, peer_pairs=6, quick=True,
                     variants=(DEFAULT_HYBRID, FLOATING_ONLY, FULL_AUTO),
                     coarse_variants=(FLOATING_ONLY, FULL_AUTO),
                     render_frames=3)
     one_clip = int(math.ceil(clip.duration * scene.simulation.fps))
     return Plan(clip_frames=one_clip, scaling_loops=(5000, 10000, 40000, 80000),
-                scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_rounds=3,
+                scaling_frames=5, scaling_calibration=8, yarn_repeats=20, peer_pairs=24,
                 quick=False)
 
 
@@ -429,34 +429,22 @@ def scaling_fits(points: list) -> dict:
 
 
 def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
-    """run_core's measurement in a light form: the full-physics simulation of
-    the lockstep run (already settled and compiled) timed, then Taichi's cloth
-    demo at the same particle count in its own process, alternately for
-    peer_rounds rounds; the median round's ratio."""
-    from knit.bench import _timed, run_peer_process
-    n_p, n_sub = full_auto.particle_count, full_auto.substeps
-    rounds, per_batch = [], 2 if plan.quick else 3
-    for _ in range(plan.peer_rounds):
-        t = _timed(full_auto.step, per_batch)
-        peer = run_peer_process(n_p, arch, repeats=per_batch * n_sub)  # as many substeps
-        ours = t * 1e9 / (n_p * n_sub)
-        rounds.append({"ratio": ours / peer["ns_per_particle_substep"], "ms_per_frame": t * 1e3,
-                       "ns_per_particle_substep": ours, "peer": peer})
-    mid = sorted(rounds, key=lambda r: r["ratio"])[len(rounds) // 2]
-    core = {"particles": int(n_p), "springs": int(full_auto.spring_count), "substeps": int(n_sub),
-            "loops": int(full_auto.garment.loop_count), "ms_per_frame": mid["ms_per_frame"],
-            "ns_per_particle_substep": mid["ns_per_particle_substep"],
-            "peer_ns_per_particle_substep": mid["peer"]["ns_per_particle_substep"],
-            "ratio_core_over_peer": mid["ratio"],
-            "method": f"full physics at the automatic step timed (best of 3 batches of "
-                      f"{per_batch} frames), then the peer in a fresh process "
-                      f"(best of 3 batches of as many substeps); {plan.peer_rounds} round(s), "
-                      f"median ratio",
-            "rounds": [{k: r[k] for k in ("ratio", "ms_per_frame", "ns_per_particle_substep")}
-                       | {"peer_ns_per_particle_substep": r["peer"]["ns_per_particle_substep"]}
-                       for r in rounds]}
-    peers = [dict(mid["peer"], our_ns_per_particle_substep=mid["ns_per_particle_substep"],
-                  ratio_ours_over_peer=mid["ratio"])]
+    """run_core's measurement on the lockstep run's full-physics simulation
+    (already settled and compiled): plan.peer_pairs pairs of one of its frames
+    and as many substeps of Taichi's cloth demo (knit.bench.measure_pairs)."""
+    from knit.bench import measure_pairs
+    m = measure_pairs(full_auto, arch, plan.peer_pairs, desc="accuracy: core vs peer")
+    core = {"particles": int(full_auto.particle_count), "springs": int(full_auto.spring_count),
+            "substeps": int(full_auto.substeps), "loops": int(full_auto.garment.loop_count),
+            **m["core"],
+            "peer_ns_per_particle_substep": m["peer"]["ns_per_particle_substep"],
+            "ratio_core_over_peer": m["ratio"], "ratio_best": m["ratio_best"],
+            "method": f"{m['core']['pairs']} pairs of one frame of full physics at the "
+                      f"automatic step and as many substeps of the peer, one after the "
+                      f"other; the median pair's ratio (knit.bench.measure_pairs)",
+            "rounds": m["rounds"]}
+    peers = [dict(m["peer"], our_ns_per_particle_substep=core["ns_per_particle_substep"],
+                  ratio_ours_over_peer=m["ratio"])]
     return peers, core
 
 

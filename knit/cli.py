@@ -202,7 +202,8 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true",
                    help="accuracy: the preview garment and a short clip (under 90 s)")
     b.add_argument("--out", default="out/bench", help="folder for bench.json")
-    b.add_argument("--frames", type=_positive_int, default=30, help="frames to time")
+    b.add_argument("--frames", type=_positive_int, default=30,
+                   help="frames to time (core: pairs of one frame and the peer)")
     b.add_argument("--remesh", action="store_true",
                    help="core: full physics on the adaptive mesh; layers: the hybrid on the "
                         "adaptive mesh against full physics on the loop lattice")
@@ -529,9 +530,10 @@ def cmd_bench(args) -> int:
           f"{y['ms_per_frame']:.1f} ms/frame")
     print(f"peer (taichi mass_spring_3d_ggui, {p['particles']} particles): "
           f"{p['ns_per_particle_substep']:.2f} ns/particle-substep")
-    rounds = ", ".join(f"{r['ratio']:.2f}" for r in result["rounds"])
-    print(f"ratio core/peer: {result['ratio_core_over_peer']:.2f} (median of rounds {rounds})"
-          f"  -> {out / 'bench.json'}")
+    q = np.quantile([r["ratio"] for r in result["rounds"]], [0.25, 0.75])
+    print(f"ratio core/peer: {result['ratio_core_over_peer']:.2f} (median of "
+          f"{len(result['rounds'])} pairs, quartiles {q[0]:.2f}-{q[1]:.2f}; fastest over "
+          f"fastest {result['ratio_best']:.2f})  -> {out / 'bench.json'}")
     return 0
 
 

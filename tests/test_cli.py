@@ -178,6 +178,9 @@ def test_bench_layers_times_the_hybrid_against_full_physics_on_the_same_mesh(tmp
 
 
 def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
+    """Ours and the peer timed in pairs (knit.bench.measure_pairs): each pair's
+    ratio is its two times per particle-substep, the reported ratio the median
+    pair's, the records' times the medians, the fastest no slower than them."""
     r = run("bench", "--suite", "core", "--scene", PREVIEW, "--frames", "3", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     b = json.loads((tmp_path / "bench.json").read_text())
@@ -190,9 +193,32 @@ def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
     assert peer["ns_per_particle_substep"] == pytest.approx(
         peer["ms_per_frame"] * 1e6 / (peer["particles"] * peer["substeps"]), rel=1e-9)
     assert abs(peer["particles"] - core["particles"]) <= 2 * peer["n"]   # n x n ~ ours
-    assert b["ratio_core_over_peer"] == pytest.approx(
-        core["ns_per_particle_substep"] / peer["ns_per_particle_substep"])
+    assert peer["substeps_per_batch"] == core["substeps"]      # as many substeps as a frame
+    rounds = b["rounds"]
+    assert len(rounds) == core["pairs"] == 3
+    for q in rounds:
+        assert q["ratio"] == pytest.approx(
+            q["core_ns_per_particle_substep"] / q["peer_ns_per_particle_substep"])
+        assert q["core_ns_per_particle_substep"] == pytest.approx(
+            q["core_ms_per_frame"] * 1e6 / (core["particles"] * core["substeps"]))
+    assert b["ratio_core_over_peer"] == pytest.approx(float(np.median([q["ratio"] for q in rounds])))
+    assert core["ms_per_frame"] == pytest.approx(
+        float(np.median([q["core_ms_per_frame"] for q in rounds])))
+    assert peer["ns_per_particle_substep"] == pytest.approx(
+        float(np.median([q["peer_ns_per_particle_substep"] for q in rounds])))
+    assert core["ns_per_particle_substep_best"] == pytest.approx(
+        min(q["core_ns_per_particle_substep"] for q in rounds))
+    assert b["ratio_best"] == pytest.approx(core["ns_per_particle_substep_best"]
+                                            / peer["ns_per_particle_substep_best"])
     assert b["yarn"]["ms_per_frame"] > 0 and b["yarn"]["loops"] == core["loops"]
+
+
+def test_peer_process_reports_a_failed_start():
+    """The peer's child process failing (here: an arch Taichi does not have) is an
+    error naming the peer and the child's last line, not a hang on its pipe."""
+    from knit.bench import PeerProcess
+    with pytest.raises(RuntimeError, match="peer benchmark failed.*no_such_arch"):
+        PeerProcess(100, "no_such_arch")
 
 
 # -- bad input, every class (issue 8 part 6): exit 2, one line naming the file or option
