@@ -9,15 +9,24 @@ child process (it calls ti.init itself) kept alive for the whole run
 (`PeerProcess`): it builds the demo once and then times batches on request.
 
 The two are timed in pairs, one right after the other: one frame of ours, then
-as many substeps of the peer (the order swapped every other pair), each pair's
-ratio its own, and the reported ratio the median of the pairs'. The machines
-here are shared and noisy, and their speed wanders on a scale of seconds (the
-peer alone, batches of 219 substeps back to back for 40 s: 47 to 138 ns per
-particle-substep): a pair takes about a second, so its two halves see nearly
-the same machine, where the earlier rounds (ten frames of ours, then the peer
-in a fresh process, 20-30 s apart) saw different ones and spread from 0.72 to
-1.15 within a run. `ratio_best` (our fastest frame over the peer's fastest
-batch) is a second estimate, from the quietest moments each side caught.
+as many substeps of the peer (the order swapped every other pair). Each side's
+time is its fastest over the pairs, and the reported ratio is our fastest
+frame over the peer's fastest batch: timing noise on a shared machine only
+ever adds time, so the minimum is the estimate of a program's own cost that
+noise disturbs least (Chen and Revels 2016, "Robust benchmarking in noisy
+environments"; the rounds this replaces took each side's best of three
+batches too). The median of the pairs' own ratios is reported beside it
+(`ratio_pairs_median`): ours reads about 12 MB a substep against the peer's
+1 MB, so a neighbour's load slows ours more, and that median says how much
+on the day.
+
+Why pairs: these machines' speed wanders on a scale of seconds (the peer
+alone, batches of 219 substeps back to back for 40 s: 47 to 138 ns per
+particle-substep). A pair takes about a second, so its two halves see nearly
+the same machine, and both sides get as many chances at a quiet moment. The
+rounds this replaces (ten frames of ours, then the peer in a fresh process,
+20-30 s later) saw different machines: their ratios spread from 0.72 to 1.15
+within one run.
 """
 from __future__ import annotations
 
@@ -65,20 +74,22 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
     yarn = run_yarn(sim, scene)
     return {"machine": machine(), "arch": arch, "core": core, "yarn": yarn,
             "peer": pairs["peer"], "ratio_core_over_peer": pairs["ratio"],
-            "ratio_best": pairs["ratio_best"], "rounds": pairs["rounds"]}
+            "ratio_pairs_median": pairs["ratio_pairs_median"], "rounds": pairs["rounds"]}
 
 
 def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dict:
     """`pairs` pairs of one frame of `sim` (settled and compiled) and as many
     substeps of the peer at the same particle count, one right after the
     other, the order swapped every other pair. Returns
-      rounds: per pair, its ratio (ours over the peer per particle-substep),
-              our frame's ms and ns per particle-substep, the peer's ns;
-      ratio: the median of the pairs' ratios;
-      ratio_best: our fastest frame over the peer's fastest batch;
-      core: ms_per_frame and ns_per_particle_substep (medians), their
-            fastest (_best), pairs;
-      peer: the demo's record (load_peer's), its times the medians."""
+      core: ms_per_frame and ns_per_particle_substep, our fastest frame's,
+            their medians (_median), pairs;
+      peer: the demo's record (load_peer's) with its fastest batch's
+            ms_per_substep, ms_per_frame, ns_per_particle_substep, and the
+            median ns (ns_per_particle_substep_median);
+      ratio: core over peer per particle-substep, fastest over fastest;
+      ratio_pairs_median: the median of the pairs' own ratios;
+      rounds: per pair, its ratio, our frame's ms and ns per particle-substep
+            and the peer's ns."""
     import taichi as ti
     from tqdm import tqdm
     n_p, n_sub = sim.particle_count, sim.substeps
@@ -103,21 +114,22 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
         record = peer.record
     o_ns = np.array(t_ours) * 1e9 / (n_p * n_sub)
     p_ns = np.array(t_peer) * 1e9 / (record["particles"] * n_sub)
-    ratios = o_ns / p_ns
-    t_o, p_med = float(np.median(t_ours)), float(np.median(p_ns))
-    core = {"ms_per_frame": t_o * 1e3, "ns_per_particle_substep": t_o * 1e9 / (n_p * n_sub),
-            "ms_per_frame_best": float(min(t_ours)) * 1e3,
-            "ns_per_particle_substep_best": float(o_ns.min()), "pairs": len(t_ours)}
+    pair_ratios = o_ns / p_ns
+    core = {"ms_per_frame": float(min(t_ours)) * 1e3,
+            "ns_per_particle_substep": float(o_ns.min()),
+            "ms_per_frame_median": float(np.median(t_ours)) * 1e3,
+            "ns_per_particle_substep_median": float(np.median(o_ns)), "pairs": len(t_ours)}
+    best = float(p_ns.min())
     peer_rec = dict(record, substeps_per_batch=int(n_sub),
-                    ms_per_substep=p_med * record["particles"] * 1e-6,
-                    ms_per_frame=p_med * record["particles"] * 1e-6 * record["substeps"],
-                    ns_per_particle_substep=p_med,
-                    ns_per_particle_substep_best=float(p_ns.min()))
+                    ms_per_substep=best * record["particles"] * 1e-6,
+                    ms_per_frame=best * record["particles"] * 1e-6 * record["substeps"],
+                    ns_per_particle_substep=best,
+                    ns_per_particle_substep_median=float(np.median(p_ns)))
     rounds = [{"ratio": float(q), "core_ms_per_frame": t * 1e3, "core_ns_per_particle_substep":
                float(a), "peer_ns_per_particle_substep": float(b)}
-              for q, t, a, b in zip(ratios, t_ours, o_ns, p_ns)]
-    return {"rounds": rounds, "ratio": float(np.median(ratios)),
-            "ratio_best": float(o_ns.min() / p_ns.min()), "core": core, "peer": peer_rec}
+              for q, t, a, b in zip(pair_ratios, t_ours, o_ns, p_ns)]
+    return {"core": core, "peer": peer_rec, "ratio": float(o_ns.min() / best),
+            "ratio_pairs_median": float(np.median(pair_ratios)), "rounds": rounds}
 
 
 def run_layers(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,

@@ -438,10 +438,10 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
             "substeps": int(full_auto.substeps), "loops": int(full_auto.garment.loop_count),
             **m["core"],
             "peer_ns_per_particle_substep": m["peer"]["ns_per_particle_substep"],
-            "ratio_core_over_peer": m["ratio"], "ratio_best": m["ratio_best"],
+            "ratio_core_over_peer": m["ratio"], "ratio_pairs_median": m["ratio_pairs_median"],
             "method": f"{m['core']['pairs']} pairs of one frame of full physics at the "
                       f"automatic step and as many substeps of the peer, one after the "
-                      f"other; the median pair's ratio (knit.bench.measure_pairs)",
+                      f"other; fastest over fastest (knit.bench.measure_pairs)",
             "rounds": m["rounds"]}
     peers = [dict(m["peer"], our_ns_per_particle_substep=core["ns_per_particle_substep"],
                   ratio_ours_over_peer=m["ratio"])]

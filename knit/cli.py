@@ -524,16 +524,19 @@ def cmd_bench(args) -> int:
     atomic_write(out / "bench.json", lambda p: p.write_text(json.dumps(result, indent=2)))
     c, p = result["core"], result["peer"]
     print(f"core: {c['particles']} particles, {c['springs']} springs, {c['substeps']} substeps/frame, "
-          f"{c['ms_per_frame']:.1f} ms/frame, {c['ns_per_particle_substep']:.2f} ns/particle-substep")
+          f"fastest frame {c['ms_per_frame']:.1f} ms, {c['ns_per_particle_substep']:.2f} "
+          f"ns/particle-substep (median {c['ms_per_frame_median']:.1f} ms, "
+          f"{c['ns_per_particle_substep_median']:.2f} ns)")
     y = result["yarn"]
     print(f"yarn geometry ({y['pattern']}, {y.get('loops_drawn', '?')} loops drawn): "
           f"{y['ms_per_frame']:.1f} ms/frame")
     print(f"peer (taichi mass_spring_3d_ggui, {p['particles']} particles): "
-          f"{p['ns_per_particle_substep']:.2f} ns/particle-substep")
-    q = np.quantile([r["ratio"] for r in result["rounds"]], [0.25, 0.75])
-    print(f"ratio core/peer: {result['ratio_core_over_peer']:.2f} (median of "
-          f"{len(result['rounds'])} pairs, quartiles {q[0]:.2f}-{q[1]:.2f}; fastest over "
-          f"fastest {result['ratio_best']:.2f})  -> {out / 'bench.json'}")
+          f"fastest {p['ns_per_particle_substep']:.2f} ns/particle-substep "
+          f"(median {p['ns_per_particle_substep_median']:.2f})")
+    q = np.quantile([r["ratio"] for r in result["rounds"]], [0.25, 0.5, 0.75])
+    print(f"ratio core/peer: {result['ratio_core_over_peer']:.2f} (fastest over fastest in "
+          f"{len(result['rounds'])} pairs; the pairs' own ratios: median {q[1]:.2f}, quartiles "
+          f"{q[0]:.2f}-{q[2]:.2f})  -> {out / 'bench.json'}")
     return 0
 
 

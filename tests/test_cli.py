@@ -178,9 +178,10 @@ def test_bench_layers_times_the_hybrid_against_full_physics_on_the_same_mesh(tmp
 
 
 def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
-    """Ours and the peer timed in pairs (knit.bench.measure_pairs): each pair's
-    ratio is its two times per particle-substep, the reported ratio the median
-    pair's, the records' times the medians, the fastest no slower than them."""
+    """Ours and the peer timed in pairs (knit.bench.measure_pairs): each side's
+    record is its fastest batch, spread over particles x substeps; the ratio is
+    fastest over fastest; each pair's ratio is its own two times; the medians
+    are the pairs' medians and no faster than the fastest."""
     r = run("bench", "--suite", "core", "--scene", PREVIEW, "--frames", "3", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     b = json.loads((tmp_path / "bench.json").read_text())
@@ -194,6 +195,8 @@ def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
         peer["ms_per_frame"] * 1e6 / (peer["particles"] * peer["substeps"]), rel=1e-9)
     assert abs(peer["particles"] - core["particles"]) <= 2 * peer["n"]   # n x n ~ ours
     assert peer["substeps_per_batch"] == core["substeps"]      # as many substeps as a frame
+    assert b["ratio_core_over_peer"] == pytest.approx(
+        core["ns_per_particle_substep"] / peer["ns_per_particle_substep"])
     rounds = b["rounds"]
     assert len(rounds) == core["pairs"] == 3
     for q in rounds:
@@ -201,15 +204,13 @@ def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
             q["core_ns_per_particle_substep"] / q["peer_ns_per_particle_substep"])
         assert q["core_ns_per_particle_substep"] == pytest.approx(
             q["core_ms_per_frame"] * 1e6 / (core["particles"] * core["substeps"]))
-    assert b["ratio_core_over_peer"] == pytest.approx(float(np.median([q["ratio"] for q in rounds])))
-    assert core["ms_per_frame"] == pytest.approx(
+    for rec, key in ((core, "core_ns_per_particle_substep"), (peer, "peer_ns_per_particle_substep")):
+        times = [q[key] for q in rounds]
+        assert rec["ns_per_particle_substep"] == pytest.approx(min(times))
+        assert rec["ns_per_particle_substep_median"] == pytest.approx(float(np.median(times)))
+    assert core["ms_per_frame_median"] == pytest.approx(
         float(np.median([q["core_ms_per_frame"] for q in rounds])))
-    assert peer["ns_per_particle_substep"] == pytest.approx(
-        float(np.median([q["peer_ns_per_particle_substep"] for q in rounds])))
-    assert core["ns_per_particle_substep_best"] == pytest.approx(
-        min(q["core_ns_per_particle_substep"] for q in rounds))
-    assert b["ratio_best"] == pytest.approx(core["ns_per_particle_substep_best"]
-                                            / peer["ns_per_particle_substep_best"])
+    assert b["ratio_pairs_median"] == pytest.approx(float(np.median([q["ratio"] for q in rounds])))
     assert b["yarn"]["ms_per_frame"] > 0 and b["yarn"]["loops"] == core["loops"]
 
 
