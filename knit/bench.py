@@ -9,7 +9,8 @@ child process (it calls ti.init itself) kept alive for the whole run
 (`PeerProcess`): it builds the demo once and then times batches on request.
 
 The two are timed in pairs, one right after the other: one frame of ours, then
-as many substeps of the peer (the order swapped every other pair). Each side's
+a batch of the peer's substeps that lasts about as long (set by two untimed
+pairs first), the order swapped every other pair. Each side's
 time is its fastest over the pairs, and the reported ratio is our fastest
 frame over the peer's fastest batch: timing noise on a shared machine only
 ever adds time, so the minimum is the estimate of a program's own cost that
@@ -77,10 +78,14 @@ def run_core(scene, clip, *, frames: int = 30, arch: str = "cpu", substeps=None,
             "ratio_pairs_median": pairs["ratio_pairs_median"], "rounds": pairs["rounds"]}
 
 
+WARM_PAIRS = 2      # untimed pairs before measure_pairs' timed ones
+
+
 def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dict:
-    """`pairs` pairs of one frame of `sim` (settled and compiled) and as many
-    substeps of the peer at the same particle count, one right after the
-    other, the order swapped every other pair. Returns
+    """`pairs` pairs of one frame of `sim` (settled and compiled) and a batch of
+    the peer's substeps at the same particle count that lasts about as long
+    (the batch's substeps set by WARM_PAIRS untimed pairs), one right after
+    the other, the order swapped every other pair. Returns
       core: ms_per_frame and ns_per_particle_substep, our fastest frame's,
             their medians (_median), pairs;
       peer: the demo's record (load_peer's) with its fastest batch's
@@ -88,8 +93,8 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
             median ns (ns_per_particle_substep_median);
       ratio: core over peer per particle-substep, fastest over fastest;
       ratio_pairs_median: the median of the pairs' own ratios;
-      rounds: per pair, its ratio, our frame's ms and ns per particle-substep
-            and the peer's ns."""
+      rounds: per pair, its ratio, our frame's ms and ns per particle-substep,
+            the peer's batch's ms and ns."""
     import taichi as ti
     from tqdm import tqdm
     n_p, n_sub = sim.particle_count, sim.substeps
@@ -104,30 +109,34 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
 
     t_ours, t_peer = [], []
     with PeerProcess(n_p, arch) as peer:
+        # two untimed pairs set the peer's batch to last as long as our frame, so
+        # neither side's batches are likelier to fall in a quiet moment
+        warm = [(ours(), peer.time(n_sub)) for _ in range(WARM_PAIRS)]
+        k = int(np.clip(round(n_sub * np.median([o / q for o, q in warm])), 1, 4 * n_sub))
         for r in tqdm(range(max(1, pairs)), desc=desc, unit="pair", disable=quiet):
             if r % 2 == 0:
                 t_ours.append(ours())
-                t_peer.append(peer.time(n_sub))
+                t_peer.append(peer.time(k))
             else:
-                t_peer.append(peer.time(n_sub))
+                t_peer.append(peer.time(k))
                 t_ours.append(ours())
         record = peer.record
     o_ns = np.array(t_ours) * 1e9 / (n_p * n_sub)
-    p_ns = np.array(t_peer) * 1e9 / (record["particles"] * n_sub)
+    p_ns = np.array(t_peer) * 1e9 / (record["particles"] * k)
     pair_ratios = o_ns / p_ns
     core = {"ms_per_frame": float(min(t_ours)) * 1e3,
             "ns_per_particle_substep": float(o_ns.min()),
             "ms_per_frame_median": float(np.median(t_ours)) * 1e3,
             "ns_per_particle_substep_median": float(np.median(o_ns)), "pairs": len(t_ours)}
     best = float(p_ns.min())
-    peer_rec = dict(record, substeps_per_batch=int(n_sub),
+    peer_rec = dict(record, substeps_per_batch=k,
                     ms_per_substep=best * record["particles"] * 1e-6,
                     ms_per_frame=best * record["particles"] * 1e-6 * record["substeps"],
                     ns_per_particle_substep=best,
                     ns_per_particle_substep_median=float(np.median(p_ns)))
     rounds = [{"ratio": float(q), "core_ms_per_frame": t * 1e3, "core_ns_per_particle_substep":
-               float(a), "peer_ns_per_particle_substep": float(b)}
-              for q, t, a, b in zip(pair_ratios, t_ours, o_ns, p_ns)]
+               float(a), "peer_ms_per_batch": tp * 1e3, "peer_ns_per_particle_substep": float(b)}
+              for q, t, a, tp, b in zip(pair_ratios, t_ours, o_ns, t_peer, p_ns)]
     return {"core": core, "peer": peer_rec, "ratio": float(o_ns.min() / best),
             "ratio_pairs_median": float(np.median(pair_ratios)), "rounds": rounds}
 

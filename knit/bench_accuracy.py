@@ -431,7 +431,7 @@ def scaling_fits(points: list) -> dict:
 def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
     """run_core's measurement on the lockstep run's full-physics simulation
     (already settled and compiled): plan.peer_pairs pairs of one of its frames
-    and as many substeps of Taichi's cloth demo (knit.bench.measure_pairs)."""
+    and a batch of Taichi's cloth demo lasting as long (knit.bench.measure_pairs)."""
     from knit.bench import measure_pairs
     m = measure_pairs(full_auto, arch, plan.peer_pairs, desc="accuracy: core vs peer")
     core = {"particles": int(full_auto.particle_count), "springs": int(full_auto.spring_count),
@@ -440,7 +440,7 @@ def run_core_light(full_auto, plan: Plan, arch: str) -> tuple[list, dict]:
             "peer_ns_per_particle_substep": m["peer"]["ns_per_particle_substep"],
             "ratio_core_over_peer": m["ratio"], "ratio_pairs_median": m["ratio_pairs_median"],
             "method": f"{m['core']['pairs']} pairs of one frame of full physics at the "
-                      f"automatic step and as many substeps of the peer, one after the "
+                      f"automatic step and a batch of the peer lasting as long, one after the "
                       f"other; fastest over fastest (knit.bench.measure_pairs)",
             "rounds": m["rounds"]}
     peers = [dict(m["peer"], our_ns_per_particle_substep=core["ns_per_particle_substep"],

@@ -194,7 +194,7 @@ def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
     assert peer["ns_per_particle_substep"] == pytest.approx(
         peer["ms_per_frame"] * 1e6 / (peer["particles"] * peer["substeps"]), rel=1e-9)
     assert abs(peer["particles"] - core["particles"]) <= 2 * peer["n"]   # n x n ~ ours
-    assert peer["substeps_per_batch"] == core["substeps"]      # as many substeps as a frame
+    assert 1 <= peer["substeps_per_batch"] <= 4 * core["substeps"]  # a batch as long as a frame
     assert b["ratio_core_over_peer"] == pytest.approx(
         core["ns_per_particle_substep"] / peer["ns_per_particle_substep"])
     rounds = b["rounds"]
@@ -204,6 +204,8 @@ def test_bench_core_measures_ours_and_the_peer_in_one_run(tmp_path):
             q["core_ns_per_particle_substep"] / q["peer_ns_per_particle_substep"])
         assert q["core_ns_per_particle_substep"] == pytest.approx(
             q["core_ms_per_frame"] * 1e6 / (core["particles"] * core["substeps"]))
+        assert q["peer_ns_per_particle_substep"] == pytest.approx(
+            q["peer_ms_per_batch"] * 1e6 / (peer["particles"] * peer["substeps_per_batch"]))
     for rec, key in ((core, "core_ns_per_particle_substep"), (peer, "peer_ns_per_particle_substep")):
         times = [q[key] for q in rounds]
         assert rec["ns_per_particle_substep"] == pytest.approx(min(times))
