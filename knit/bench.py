@@ -257,7 +257,11 @@ class PeerProcess:
         self._err = tempfile.TemporaryFile(mode="w+")
         self._proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, stderr=self._err, text=True)
-        self.record = json.loads(self._reply(PEER_READY))
+        try:
+            self.record = json.loads(self._reply(PEER_READY))
+        except BaseException:
+            self.close()
+            raise
 
     def _reply(self, prefix: str) -> str:
         for line in self._proc.stdout:              # Taichi's banner may come first
@@ -273,13 +277,19 @@ class PeerProcess:
         self._proc.stdin.flush()
         return float(self._reply(PEER_TIME))
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
+    def close(self):
+        """End the child (its stdin closed, it returns) and drop its stderr file."""
         try:
             self._proc.stdin.close()
             self._proc.wait(timeout=60)
         except (OSError, subprocess.TimeoutExpired):
             self._proc.kill()
+            self._proc.wait()
+        self._proc.stdout.close()
         self._err.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
