@@ -86,8 +86,9 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
     the peer's substeps at the same particle count that lasts about as long
     (the batch's substeps set by WARM_PAIRS untimed pairs), one right after
     the other, the order swapped every other pair. Returns
-      core: ms_per_frame and ns_per_particle_substep, our fastest frame's,
-            their medians (_median), pairs;
+      core: particles, substeps, ms_per_frame and ns_per_particle_substep of
+            our fastest frame (per particle-substep: each frame over the
+            particles and substeps it began with), their medians (_median), pairs;
       peer: the demo's record (load_peer's) with its fastest batch's
             ms_per_substep, ms_per_frame, ns_per_particle_substep, and the
             median ns (ns_per_particle_substep_median);
@@ -100,7 +101,10 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
     n_p, n_sub = sim.particle_count, sim.substeps
     quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
 
+    counts = []                      # per timed frame: the particles and substeps it began with
+
     def ours() -> float:
+        counts.append((sim.particle_count, sim.substeps))   # a remesh (--remesh) changes them
         ti.sync()
         t0 = time.perf_counter()
         sim.step()
@@ -112,6 +116,7 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
         # two untimed pairs set the peer's batch to last as long as our frame, so
         # neither side's batches are likelier to fall in a quiet moment
         warm = [(ours(), peer.time(n_sub)) for _ in range(WARM_PAIRS)]
+        del counts[:]
         k = int(np.clip(round(n_sub * np.median([o / q for o, q in warm])), 1, 4 * n_sub))
         for r in tqdm(range(max(1, pairs)), desc=desc, unit="pair", disable=quiet):
             if r % 2 == 0:
@@ -121,11 +126,14 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
                 t_peer.append(peer.time(k))
                 t_ours.append(ours())
         record = peer.record
-    o_ns = np.array(t_ours) * 1e9 / (n_p * n_sub)
+    work = np.array([p * q for p, q in counts], np.float64)          # particle-substeps
+    o_ns = np.array(t_ours) * 1e9 / work
     p_ns = np.array(t_peer) * 1e9 / (record["particles"] * k)
     pair_ratios = o_ns / p_ns
-    core = {"ms_per_frame": float(min(t_ours)) * 1e3,
-            "ns_per_particle_substep": float(o_ns.min()),
+    fast = int(np.argmin(o_ns))
+    core = {"particles": int(counts[fast][0]), "substeps": int(counts[fast][1]),
+            "ms_per_frame": float(t_ours[fast]) * 1e3,
+            "ns_per_particle_substep": float(o_ns[fast]),
             "ms_per_frame_median": float(np.median(t_ours)) * 1e3,
             "ns_per_particle_substep_median": float(np.median(o_ns)), "pairs": len(t_ours)}
     best = float(p_ns.min())
