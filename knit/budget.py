@@ -563,6 +563,13 @@ def prior_scale_ms(front: Front, sim) -> float:
             * float(r["step_factor"]))
 
 
+def measured_text(ms: float, frames: int) -> str:
+    """The summary's words for the current choice's measured median (FrameBudget.measured_ms)."""
+    if frames == 0:
+        return "not measured (no frame after the settle frames and the choice's first)"
+    return f"measured {ms:.1f} ms/frame (median of its last {frames} frames)"
+
+
 class FrameBudget:
     """The controller on a live simulation: `after_step(ms)` per frame (the
     wall time of `sim.step()`), its choices applied with `sim.set_ratios`
@@ -657,9 +664,8 @@ class FrameBudget:
 
     def summary(self) -> str:
         c = self.controller
-        m, n = self.measured_ms()
         return (f"budget {self.budget_ms:g} ms/frame: ended on {c.current.label()}, "
-                f"measured {m:.1f} ms/frame (median of its last {n} frames), "
+                f"{measured_text(*self.measured_ms())}, "
                 f"predicted {c.predicted_ms():.1f}; "
                 f"{c.switches} switch(es)"
                 + (f", re-division {max(self.switch_ms):.0f} ms at most" if self.switch_ms else "")

@@ -478,6 +478,14 @@ calibration_frames = 6
 """
 
 
+def test_the_summary_of_a_choice_never_measured_says_so():
+    """An export shorter than the settle frames ends with no measured frame:
+    the summary says so instead of printing nan."""
+    from knit.budget import measured_text
+    assert "nan" not in measured_text(math.nan, 0) and "not measured" in measured_text(math.nan, 0)
+    assert measured_text(12.34, 5) == "measured 12.3 ms/frame (median of its last 5 frames)"
+
+
 def test_export_with_a_budget_picks_and_records_its_choice(tmp_path):
     scene = tmp_path / "small.toml"
     scene.write_text(SMALL_SCENE)
