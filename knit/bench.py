@@ -101,37 +101,36 @@ def measure_pairs(sim, arch: str, pairs: int, desc: str = "core vs peer") -> dic
     n_p, n_sub = sim.particle_count, sim.substeps
     quiet = os.environ.get("KNITSIM_PROGRESS") == "0"
 
-    counts = []                      # per timed frame: the particles and substeps it began with
-
-    def ours() -> float:
-        counts.append((sim.particle_count, sim.substeps))   # a remesh (--remesh) changes them
+    def ours() -> tuple:
+        """(seconds, particles, substeps) of one frame; the counts are those it
+        began with (a remesh under --remesh changes them)."""
+        n, s = sim.particle_count, sim.substeps
         ti.sync()
         t0 = time.perf_counter()
         sim.step()
         ti.sync()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, n, s
 
-    t_ours, t_peer = [], []
+    frames, t_peer = [], []
     with PeerProcess(n_p, arch) as peer:
         # two untimed pairs set the peer's batch to last as long as our frame, so
         # neither side's batches are likelier to fall in a quiet moment
-        warm = [(ours(), peer.time(n_sub)) for _ in range(WARM_PAIRS)]
-        del counts[:]
+        warm = [(ours()[0], peer.time(n_sub)) for _ in range(WARM_PAIRS)]
         k = int(np.clip(round(n_sub * np.median([o / q for o, q in warm])), 1, 4 * n_sub))
         for r in tqdm(range(max(1, pairs)), desc=desc, unit="pair", disable=quiet):
             if r % 2 == 0:
-                t_ours.append(ours())
+                frames.append(ours())
                 t_peer.append(peer.time(k))
             else:
                 t_peer.append(peer.time(k))
-                t_ours.append(ours())
+                frames.append(ours())
         record = peer.record
-    work = np.array([p * q for p, q in counts], np.float64)          # particle-substeps
-    o_ns = np.array(t_ours) * 1e9 / work
+    t_ours = [f[0] for f in frames]
+    o_ns = np.array([t * 1e9 / (n * s) for t, n, s in frames])
     p_ns = np.array(t_peer) * 1e9 / (record["particles"] * k)
     pair_ratios = o_ns / p_ns
     fast = int(np.argmin(o_ns))
-    core = {"particles": int(counts[fast][0]), "substeps": int(counts[fast][1]),
+    core = {"particles": int(frames[fast][1]), "substeps": int(frames[fast][2]),
             "ms_per_frame": float(t_ours[fast]) * 1e3,
             "ns_per_particle_substep": float(o_ns[fast]),
             "ms_per_frame_median": float(np.median(t_ours)) * 1e3,
